@@ -79,7 +79,7 @@ def main() -> None:
         # a new tau per measurement: a new key, so nothing is reused
         c = load([*base, f"ensemble.actors={actors}", f"ensemble.tau={actors + 7}"])
         t0 = time.perf_counter()
-        build_targets(c, manifest, par)
+        build_targets(c.output, manifest, par, c.ensemble)
         ensemble_s[actors] = time.perf_counter() - t0
 
     inside = sum(r.metrics["train_seconds"] for r in seq)

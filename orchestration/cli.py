@@ -42,6 +42,9 @@ def main(
         sys.exit(2)
     try:
         job(cfg)
+    except ConfigError as err:  # found against the data, e.g. an eval.split not prepared
+        print(f"config error: {err}", file=sys.stderr)
+        sys.exit(2)
     except DataError as err:
         print(f"data error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -131,6 +131,8 @@ class DistillConfig:
     w_gt: float = 0.4
     w_var: float = 0.5
     num_samples: int = 16  # S, for the sampled form
+    from_sizes: list[int] = field(default_factory=list)  # students from the first k teachers;
+    # empty: [K]. 1 is self-distillation from teacher 0.
 
 
 @dataclass
@@ -139,10 +141,31 @@ class EvalConfig:
 
     num_modes: int = 6  # predictions scored per model (aggregated down to this)
     tau: float = 1.0  # temperature of the ensembles being scored (1: as trained)
-    sizes: list[int] = field(default_factory=list)  # ensemble sizes; empty: 1, 2, 4, ..., K
+    best_of: int = 0  # also minADE/minFDE over this many modes (ETH/UCY: 20); 0: off
+    split: str = "val"  # the split scored (tune on val; read test once)
+    figures: int = 4  # val examples drawn (single teacher vs ensemble vs student)
     actors: int = 1
     cpus_per_actor: float = 1.0
     batch_size: int = 128
+
+
+@dataclass
+class ScalingConfig:
+    """The scaling study and the appendix's ablations (all optional; defaults cost nothing).
+
+    Ensembles are read on the eval split; every ablation student distills from all K teachers
+    with the main `distill` settings except the one knob its sweep varies.
+    """
+
+    sizes: list[int] = field(default_factory=list)  # ensemble sizes; empty: 1, 2, 4, ..., K
+    subsets: int = 1  # teacher subsets averaged per size: disjoint first, then random
+    seeds: int = 1  # seeds of each student and of the baseline (read gains against seed noise)
+    taus: list[float] = field(default_factory=list)  # students distilled (and ensembles read)
+    # at each tau
+    w_vars: list[float] = field(default_factory=list)  # students with the sampled DistillNLL
+    mappings: list[str] = field(default_factory=list)  # "M_T/N_S" (learned) or "M_T/N_S/1:1"
+    thresholds: list[float] = field(default_factory=list)  # ensemble-K aggregated with each
+    iterations: list[int] = field(default_factory=list)  # ensemble-K refined this many times
 
 
 @dataclass
@@ -181,6 +204,7 @@ class Config:
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    scaling: ScalingConfig = field(default_factory=ScalingConfig)
     mlflow: MlflowConfig = field(default_factory=MlflowConfig)
     ray: RayConfig = field(default_factory=RayConfig)
 
@@ -189,11 +213,31 @@ class Config:
         return list(self.seeds[: self.K]) if self.seeds else [self.seed + i for i in range(self.K)]
 
     def eval_sizes(self) -> list[int]:
-        """Ensemble sizes to score: `eval.sizes`, or 1, 2, 4, ... up to and including K."""
-        if self.eval.sizes:
-            return sorted(set(self.eval.sizes))
+        """Ensemble sizes to score: `scaling.sizes`, or 1, 2, 4, ... up to and including K."""
+        if self.scaling.sizes:
+            return sorted(set(self.scaling.sizes))
         sizes = [2**i for i in range(self.K.bit_length()) if 2**i < self.K]
         return [*sizes, self.K]
+
+    def from_sizes(self) -> list[int]:
+        """Ensemble sizes the main students distill from: `distill.from_sizes`, or [K]."""
+        return sorted(set(self.distill.from_sizes)) if self.distill.from_sizes else [self.K]
+
+
+def parse_mapping(text: str) -> tuple[int, int, bool]:
+    """`"M_T/N_S"` or `"M_T/N_S/1:1"` -> (M_T, N_S, one_to_one).
+
+    Raises:
+        ConfigError: naming `scaling.mappings`.
+    """
+    parts = text.split("/")
+    ok = len(parts) in (2, 3) and all(p.isdigit() and int(p) >= 1 for p in parts[:2])
+    _check(
+        ok and parts[2:] in ([], ["1:1"]),
+        "scaling.mappings",
+        f"entries are 'M_T/N_S' or 'M_T/N_S/1:1', got {text!r}",
+    )
+    return int(parts[0]), int(parts[1]), len(parts) == 3
 
 
 @dataclass
@@ -214,6 +258,38 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "train": {"epochs": 1, "batch_size": 32, "val_examples": 64},
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
+    },
+    # The scaling study of the README on the synthetic world (about 45 minutes on 2 CPUs):
+    # K=8 CPU teachers, students from 1, 4 and 8 of them, two seeds of every student and of the
+    # baseline, each ensemble size over 4 teacher subsets, and the appendix's ablations.
+    "study": {
+        "K": 8,
+        "data": {"num_scenes": 1000, "val_fraction": 0.2},
+        "distill": {"from_sizes": [1, 4, 8]},
+        "scaling": {
+            "sizes": [1, 2, 4, 8],
+            "subsets": 4,
+            "seeds": 2,
+            "taus": [1, 2, 4, 8, 16],
+            "w_vars": [0, 0.5],
+            "mappings": ["6/6/1:1", "16/6", "16/16/1:1", "16/16"],
+            "thresholds": [1, 2, 4],
+            "iterations": [0, 2, 8],
+        },
+    },
+    # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics); run per held-out scene by
+    # `python -m orchestration.loo preset=study_eth_ucy`.
+    "study_eth_ucy": {
+        "defaults": [{"override /data": "eth_ucy"}],
+        "K": 4,
+        "data": {"root": "../shared/data/eth_ucy"},
+        "model": {"num_modes": 20},
+        "student": {"num_modes": 20},
+        "train": {"epochs": 2},
+        "ensemble": {"num_modes": 20, "threshold": 0.5},
+        "eval": {"best_of": 20},
+        "distill": {"from_sizes": [1, 4]},
+        "scaling": {"sizes": [1, 2, 4], "subsets": 2, "seeds": 2, "thresholds": [0.25, 0.5, 1]},
     },
 }
 
@@ -362,17 +438,50 @@ def _check_pipeline(cfg: Config) -> None:
     _check(s.w_var >= 0, "distill.w_var", f"must be >= 0, got {s.w_var}")
     _check(s.num_samples >= 1, "distill.num_samples", f"must be >= 1, got {s.num_samples}")
     _check(ev.tau > 0, "eval.tau", f"must be > 0, got {ev.tau}")
-    _check(
-        all(1 <= k <= cfg.K for k in ev.sizes),
-        "eval.sizes",
-        f"sizes must be in [1, K={cfg.K}], got {ev.sizes}",
-    )
     smallest = min(cfg.model.num_modes, cfg.student.num_modes)
     _check(
         1 <= ev.num_modes <= smallest,
         "eval.num_modes",
         f"must be in [1, {smallest}] (the fewest modes a scored model has), got {ev.num_modes}",
     )
+    _check(ev.best_of >= 0, "eval.best_of", f"must be >= 0, got {ev.best_of}")
+    _check(ev.figures >= 0, "eval.figures", f"must be >= 0, got {ev.figures}")
+    _check(
+        ev.split.replace("_", "").isalnum(), "eval.split", f"must be a split name, got {ev.split!r}"
+    )
+    _check_study(cfg)
+
+
+def _check_study(cfg: Config) -> None:
+    """The scaling study's sizes and the ablations' values."""
+    sc, n_all = cfg.scaling, cfg.K * cfg.model.num_modes
+    for key, sizes in (("scaling.sizes", sc.sizes), ("distill.from_sizes", cfg.distill.from_sizes)):
+        _check(
+            all(1 <= k <= cfg.K for k in sizes),
+            key,
+            f"sizes must be in [1, K={cfg.K}], got {sizes}",
+        )
+    _check(sc.subsets >= 1, "scaling.subsets", f"must be >= 1, got {sc.subsets}")
+    _check(sc.seeds >= 1, "scaling.seeds", f"must be >= 1, got {sc.seeds}")
+    _check(all(t > 0 for t in sc.taus), "scaling.taus", f"must be > 0, got {sc.taus}")
+    _check(all(w >= 0 for w in sc.w_vars), "scaling.w_vars", f"must be >= 0, got {sc.w_vars}")
+    _check(
+        all(t > 0 for t in sc.thresholds), "scaling.thresholds", f"must be > 0, got {sc.thresholds}"
+    )
+    _check(
+        all(i >= 0 for i in sc.iterations),
+        "scaling.iterations",
+        f"must be >= 0, got {sc.iterations}",
+    )
+    for text in sc.mappings:
+        m_t, n_s, one = parse_mapping(text)
+        _check(m_t <= n_all, "scaling.mappings", f"{text!r}: M_T={m_t} > K*N_T={n_all}")
+        _check(not one or m_t == n_s, "scaling.mappings", f"{text!r}: 1:1 needs M_T == N_S")
+        _check(
+            n_s >= cfg.eval.num_modes,
+            "scaling.mappings",
+            f"{text!r}: N_S={n_s} < eval.num_modes={cfg.eval.num_modes}",
+        )
 
 
 def load(overrides: list[str] | tuple[str, ...] = (), config_name: str = "config") -> Config:

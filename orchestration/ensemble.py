@@ -22,7 +22,7 @@ from models.ensemble import Ensemble
 from models.mixture import TrajectoryMixture
 from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
-from orchestration.config import Config, EnsembleConfig, fingerprint
+from orchestration.config import EnsembleConfig, fingerprint
 from orchestration.fanout import map_split
 from orchestration.trainers import Trained
 from orchestration.training import TARGET_KEYS, TEACHER_KEYS
@@ -73,27 +73,28 @@ class EnsembleActor:
         return batch
 
 
-def ensemble_key(cfg: Config, teachers: list[Trained]) -> str:
+def ensemble_key(e: EnsembleConfig, teachers: list[Trained]) -> str:
     """Distillation targets depend on the teachers and the ensemble settings, nothing else."""
-    settings = {k: v for k, v in asdict(cfg.ensemble).items() if k not in _NOT_RESULT}
+    settings = {k: v for k, v in asdict(e).items() if k not in _NOT_RESULT}
     return fingerprint({"teachers": [t.key for t in teachers], "ensemble": settings})
 
 
-def build_targets(cfg: Config, manifest: dict[str, Any], teachers: list[Trained]) -> dict[str, Any]:
-    """Writes (or reuses) the distillation shards of the train split.
+def build_targets(
+    output: str, manifest: dict[str, Any], teachers: list[Trained], e: EnsembleConfig
+) -> dict[str, Any]:
+    """Writes (or reuses) the distillation shards of the train split for ensemble settings `e`.
 
     Returns:
-        Its manifest: `key`, `folder` (Parquet files), `rows`, `teachers`.
+        Its manifest: `key`, `folder` (Parquet files), `rows`, `teachers`, `reused`.
     """
-    key = ensemble_key(cfg, teachers)
-    folder = f"{cfg.output.rstrip('/')}/distill/{key}"
+    key = ensemble_key(e, teachers)
+    folder = f"{output.rstrip('/')}/distill/{key}"
     done = read_json(f"{folder}/manifest.json")
     if done is not None:
         return {**done, "reused": True}
     fs, path = filesystem(folder)
     fs.create_dir(path, recursive=True)
     fs.delete_dir_contents(path)  # a killed earlier attempt left no manifest: start over
-    e = cfg.ensemble
     ds = map_split(
         manifest["splits"]["train"],
         [*INPUT_KEYS, *TARGET_KEYS],

@@ -1,16 +1,17 @@
-"""Stage 5, evaluate: every model on the val split, through one Ray Data pass.
+"""Stage 5, evaluate: every model on one split (`eval.split`), through one Ray Data pass.
 
-An actor loads the K teachers, the student and the baseline once and, per batch, scores each
-single teacher, each ensemble size of `eval.sizes` (the first k teachers, tempered with
-`eval.tau`, mixed, reduced to `eval.num_modes` modes like the distillation targets), the
-student and the baseline. Per-example metrics come back as columns; the WOMD report, whose mAP
-pools over the split, comes back as per-example records that the driver merges and computes
-once, so the result does not depend on how Ray batched the data.
+An actor loads the K teachers and every student and baseline once and, per batch, scores each
+single teacher, each ensemble reading of `study.readings` (a subset of teachers, tempered, mixed,
+reduced to `eval.num_modes` modes like the distillation targets, or read another way), and each
+student and baseline. Per-example metrics come back as columns; the WOMD report, whose mAP pools
+over the split, comes back as per-example records that the driver merges and computes once, so
+the result does not depend on how Ray batched the data.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,9 +24,10 @@ from models.ensemble import Ensemble
 from models.flops import forward_flops
 from models.mixture import TrajectoryMixture
 from models.wayformer import INPUT_KEYS
-from orchestration.config import Config
+from orchestration.config import Config, ConfigError
 from orchestration.ensemble import load_models, reduce_modes
 from orchestration.fanout import map_split
+from orchestration.study import Reading
 from orchestration.trainers import Trained
 from scenes.shards import collate, read_shard
 
@@ -44,15 +46,14 @@ _EVAL_KEYS = (
 class EvalSpec:
     """What the evaluation actor scores (picklable)."""
 
-    teachers: list[str]
-    student: str
-    baseline: str
-    sizes: list[int]
-    tau: float
+    teachers: list[str]  # checkpoints, in teacher order
+    models: dict[str, str]  # student and baseline name -> checkpoint
+    readings: list[Reading]
     num_modes: int
-    method: str
+    method: str  # how single models with more modes are reduced (as the targets were)
     threshold: float
     iterations: int
+    best_of: int  # 0: off
     womd: WomdConfig | None  # None where the WOMD report does not apply (other step rates)
 
 
@@ -68,23 +69,37 @@ def _speed(xy: torch.Tensor, first: torch.Tensor, dt: float) -> torch.Tensor:
 
 
 class EvalActor:
-    """Ray Data actor: a val batch -> per-model metric columns `<model>|<metric>`."""
+    """Ray Data actor: a batch -> per-model metric columns `<model>|<metric>`."""
 
     def __init__(self, spec: EvalSpec, dt: float, threads: int) -> None:
         torch.set_num_threads(threads)
         self.spec, self.dt = spec, dt
         self.teachers = Ensemble(load_models(spec.teachers))
-        self.student, self.baseline = load_models([spec.student, spec.baseline])
+        self.models = dict(zip(spec.models, load_models(list(spec.models.values())), strict=True))
 
-    def _models(self, inputs: dict[str, torch.Tensor]) -> dict[str, TrajectoryMixture]:
+    def _scored(
+        self, inputs: dict[str, torch.Tensor]
+    ) -> Iterator[tuple[str, TrajectoryMixture, TrajectoryMixture]]:
+        """(name, full mixture, the mixture scored) for every model and reading."""
         s = self.spec
         members = self.teachers.member_outputs(inputs)
-        out = {f"teacher-{i}": m for i, m in enumerate(members)}
-        tempered = [m.with_temperature(s.tau) for m in members]
-        out.update({f"ensemble-K={k}": TrajectoryMixture.combine(tempered[:k]) for k in s.sizes})
-        out["student"] = self.student(inputs)
-        out["baseline"] = self.baseline(inputs)
-        return out
+        single = {f"teacher#{i}": m for i, m in enumerate(members)}
+        single.update({name: model(inputs) for name, model in self.models.items()})
+        for name, full in single.items():
+            yield name, full, reduce_modes(full, s.num_modes, s.method, s.threshold, s.iterations)
+        tempered: dict[float, list[TrajectoryMixture]] = {}
+        for r in s.readings:
+            if r.tau not in tempered:
+                tempered[r.tau] = [m.with_temperature(r.tau) for m in members]
+            full = TrajectoryMixture.combine([tempered[r.tau][i] for i in r.members])
+            if r.method == "all":
+                yield r.name, full, full
+            else:
+                yield (
+                    r.name,
+                    full,
+                    reduce_modes(full, s.num_modes, r.method, r.threshold, r.iterations),
+                )
 
     @torch.no_grad()
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -94,8 +109,7 @@ class EvalActor:
         has_future = valid.any(-1)
         s = self.spec
         out: dict[str, np.ndarray] = {}
-        for name, full in self._models(inputs).items():
-            scored = reduce_modes(full, s.num_modes, s.method, s.threshold, s.iterations)
+        for name, full, scored in self._scored(inputs):
             nan = torch.full_like(has_future, float("nan"), dtype=torch.float32)
             columns = {
                 "minADE": min_ade(scored.mean, gt, valid),
@@ -105,9 +119,14 @@ class EvalActor:
                 "NLL": torch.where(has_future, -scored.log_prob(gt, valid), nan),
                 "NLL-all-modes": torch.where(has_future, -full.log_prob(gt, valid), nan),
             }
+            if s.best_of and full.num_modes >= s.best_of and scored is not full:
+                best = reduce_modes(full, s.best_of, s.method, s.threshold, s.iterations)
+                columns[f"minADE@{s.best_of}"] = min_ade(best.mean, gt, valid)
+                columns[f"minFDE@{s.best_of}"] = min_fde(best.mean, gt, valid)
             for key, value in columns.items():
                 out[f"{name}|{key}"] = value.double().numpy()
-            if s.womd is not None:
+            # The WOMD report reads at most max_predictions modes (6): not the all-modes reading.
+            if s.womd is not None and scored.num_modes <= s.womd.max_predictions:
                 for key, value in self._womd(scored, t).items():
                     out[f"{name}|womd|{key}"] = value
         return out
@@ -138,15 +157,23 @@ class EvalActor:
         return acc.state()
 
 
+def check_split(manifest: dict[str, Any], split: str) -> None:
+    """Raises ConfigError (naming `eval.split`) unless `split` was prepared with examples."""
+    splits = manifest["splits"]
+    if not splits.get(split, {}).get("examples"):
+        known = ", ".join(k for k, v in splits.items() if v.get("examples"))
+        raise ConfigError(f"eval.split: no examples in split {split!r}; prepared: {known}")
+
+
 def model_flops(spec: EvalSpec, batch: dict[str, torch.Tensor]) -> dict[str, float]:
     """rel-FLOPs per model against one teacher (an ensemble of k counts k teachers)."""
-    teacher, student, baseline = load_models([spec.teachers[0], spec.student, spec.baseline])
+    names = list(spec.models)
+    teacher, *models = load_models([spec.teachers[0], *spec.models.values()])
     inputs = {k: batch[k] for k in INPUT_KEYS}
     ref = forward_flops(teacher, inputs)
-    out = {f"teacher-{i}": 1.0 for i in range(len(spec.teachers))}
-    out.update({f"ensemble-K={k}": float(k) for k in spec.sizes})
-    out["student"] = forward_flops(student, inputs) / ref
-    out["baseline"] = forward_flops(baseline, inputs) / ref
+    out = {f"teacher#{i}": 1.0 for i in range(len(spec.teachers))}
+    out.update({r.name: float(len(r.members)) for r in spec.readings})
+    out.update({n: forward_flops(m, inputs) / ref for n, m in zip(names, models, strict=True)})
     return out
 
 
@@ -154,28 +181,30 @@ def evaluate(
     cfg: Config,
     manifest: dict[str, Any],
     teachers: list[Trained],
-    student: Trained,
-    baseline: Trained,
+    models: list[Trained],
+    readings: list[Reading],
 ) -> dict[str, dict[str, float]]:
-    """Scores every model on the val split.
+    """Scores every teacher, model (students, baselines) and ensemble reading on `eval.split`.
 
     Returns:
         model name -> metric name -> value (per-example means, the WOMD report where it
         applies, and `rel-FLOPs`).
+
     """
     e, ev = cfg.ensemble, cfg.eval
     spec = EvalSpec(
         teachers=[t.checkpoint for t in teachers],
-        student=student.checkpoint,
-        baseline=baseline.checkpoint,
-        sizes=cfg.eval_sizes(),
-        tau=ev.tau,
+        models={m.name: m.checkpoint for m in models},
+        readings=readings,
         num_modes=ev.num_modes,
         method=e.method,
         threshold=e.threshold,
         iterations=e.iterations,
+        best_of=ev.best_of,
         womd=womd_config(cfg.data.dt),
     )
+    check_split(manifest, ev.split)
+    val = manifest["splits"][ev.split]
     val = manifest["splits"]["val"]
     ds = map_split(
         val,

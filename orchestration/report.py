@@ -1,8 +1,10 @@
 """Results as a person reads them: a table (stdout, markdown, csv) and the paper's plots.
 
-Columns follow the paper's table: 6-mode minADE / minFDE (every future step), the WOMD miss
-rate, overlap, mAP and soft-mAP (where the data is 10 Hz), brier-minFDE and the AV2 2 m miss
-rate, the NLL of the ground truth under the scored mixture, and rel-FLOPs against one teacher.
+Columns follow the paper's table: 6-mode minADE / minFDE (every future step), best-of-20 where
+`eval.best_of=20`, the WOMD miss rate, overlap, mAP and soft-mAP (where the data is 10 Hz),
+brier-minFDE and the AV2 2 m miss rate, the NLL of the ground truth under the scored mixture and
+under the model's full mixture, and rel-FLOPs against one teacher. Rows are groups of replicas
+(`study.group_of`): mean ± sd over seeds or teacher subsets.
 """
 
 from __future__ import annotations
@@ -17,10 +19,14 @@ matplotlib.use("Agg")  # files only: no display on servers or in CI
 import matplotlib.pyplot as plt
 import numpy as np
 
+from orchestration.study import group_of
+
 # (column title, result key, lower is better)
 COLUMNS = (
     ("minADE", "minADE", True),
     ("minFDE", "minFDE", True),
+    ("minADE@20", "minADE@20", True),
+    ("minFDE@20", "minFDE@20", True),
     ("MR", "MissRate/avg", True),
     ("overlap", "OverlapRate/avg", True),
     ("mAP", "mAP/avg", False),
@@ -28,84 +34,182 @@ COLUMNS = (
     ("brier-minFDE", "brier-minFDE", True),
     ("MR-2m", "MR-2m", True),
     ("NLL", "NLL", True),
+    ("NLL all modes", "NLL-all-modes", True),
     ("rel-FLOPs", "rel-FLOPs", True),
 )
 ORANGE, GREEN, GREY = "#F26035", "#009B55", "#777777"
+Results = dict[str, dict[str, float]]
+Summary = dict[str, dict[str, tuple[float, float, int]]]
+
+# The tables of a study: (title, which groups). The first is the paper's table.
+SECTIONS = (
+    (
+        "Scaling",
+        lambda g: g in ("teacher", "baseline") or g.startswith(("ensemble-K=", "student-K=")),
+    ),
+    (
+        "Temperature (students distilled from all K at tau; ensembles read at tau)",
+        lambda g: g.startswith(("student-tau=", "ensemble-tau=")),
+    ),
+    (
+        "DistillNLL: sampled with w_var vs the main student's form",
+        lambda g: g.startswith("student-wvar="),
+    ),
+    (
+        "Mapping: M_T targets, N_S student modes, learned or 1:1",
+        lambda g: g.startswith("student-MT="),
+    ),
+    (
+        "Aggregation of the K ensemble: threshold, iterations, top-M and all K*N modes",
+        lambda g: g.startswith(
+            ("ensemble-thr=", "ensemble-iters=", "ensemble-top", "ensemble-all")
+        ),
+    ),
+)
 
 
-def _order(results: dict[str, dict[str, float]]) -> list[str]:
-    """Teachers, ensembles by K, baseline, student."""
-
-    def rank(name: str) -> tuple[int, float]:
-        if name.startswith("teacher-"):
-            return 0, int(name.split("-")[1])
-        if name.startswith("ensemble-K="):
-            return 1, int(name.split("=")[1])
-        return (2, 0) if name == "baseline" else (3, 0)
-
-    return sorted(results, key=rank)
-
-
-def _present(results: dict[str, dict[str, float]]) -> list[tuple[str, str, bool]]:
-    return [c for c in COLUMNS if any(c[1] in r for r in results.values())]
+def _rank(group: str) -> tuple[int, int, str, float, str]:
+    """Teacher, ensembles by K, baseline, students by K; then each ablation by its value."""
+    kind, _, rest = group.partition("-")
+    order = {"teacher": 0, "ensemble": 1, "baseline": 2, "student": 3}[kind]
+    sweep, _, value = rest.partition("=")
+    try:
+        number = float(value.split("-")[0])
+    except ValueError:
+        number = 0.0
+    return int(sweep not in ("", "K")), order, sweep, number, group
 
 
-def rows(results: dict[str, dict[str, float]]) -> list[list[str]]:
-    """Table rows: single teachers summarised as mean ± sd over seeds, then the others."""
-    cols = _present(results)
-    teachers = [n for n in results if n.startswith("teacher-")]
-    out = []
-    if teachers:
-        cells = []
-        for _, key, _ in cols:
-            v = np.array([results[n].get(key, math.nan) for n in teachers])
-            cells.append(f"{np.mean(v):.3f} ± {np.std(v):.3f}" if len(v) > 1 else f"{v[0]:.3f}")
-        out.append([f"teacher (single, {len(teachers)} seeds)", *cells])
-    for name in _order(results):
-        if name.startswith("teacher-"):
-            continue
-        out.append([name, *(f"{results[name].get(key, math.nan):.3f}" for _, key, _ in cols)])
+def summarise(results: Results) -> Summary:
+    """Group -> metric -> (mean, sd, replicas) over the group's replicas (`name#replica`)."""
+    groups: dict[str, list[str]] = {}
+    for name in results:
+        groups.setdefault(group_of(name), []).append(name)
+    out: Summary = {}
+    for group in sorted(groups, key=_rank):
+        keys = sorted({k for n in groups[group] for k in results[n]})
+        out[group] = {}
+        for key in keys:
+            v = np.array([results[n].get(key, math.nan) for n in groups[group]], dtype=float)
+            v = v[np.isfinite(v)]
+            if len(v):
+                out[group][key] = (float(v.mean()), float(v.std()), len(v))
     return out
 
 
-def markdown(results: dict[str, dict[str, float]]) -> str:
-    """The results table in markdown."""
-    head = ["model", *(c[0] for c in _present(results))]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows(results)]
+def _present(summary: Summary) -> list[tuple[str, str, bool]]:
+    return [c for c in COLUMNS if any(c[1] in r for r in summary.values())]
+
+
+def _cell(value: tuple[float, float, int] | None) -> str:
+    if value is None:
+        return ""
+    mean, sd, n = value
+    return f"{mean:.3f} ± {sd:.3f}" if n > 1 else f"{mean:.3f}"
+
+
+def markdown(summary: Summary, title: str = "") -> str:
+    """One table: a row per group, `mean ± sd` over its replicas (seeds or teacher subsets)."""
+    cols = _present(summary)
+    head = ["model", "n", *(c[0] for c in cols)]
+    lines = [f"**{title}**", ""] if title else []
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for group, metrics in summary.items():
+        n = max((v[2] for v in metrics.values()), default=0)
+        lines.append(
+            "| " + " | ".join([group, str(n), *(_cell(metrics.get(k)) for _, k, _ in cols)]) + " |"
+        )
     return "\n".join(lines)
 
 
-def write_csv(results: dict[str, dict[str, float]], path: Path) -> None:
-    """Every model (each teacher too) and every metric, one row per model."""
+def tables(results: Results) -> str:
+    """Every section of the study that has results, as markdown tables."""
+    summary = summarise(results)
+    parts = []
+    for title, belongs in SECTIONS:
+        part = {g: m for g, m in summary.items() if belongs(g)}
+        if part:
+            parts.append(markdown(part, title))
+    return "\n\n".join(parts)
+
+
+def write_csv(results: Results, path: Path) -> None:
+    """Every replica (each teacher, seed and subset) and every metric, one row each."""
     keys = sorted({k for r in results.values() for k in r})
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["model", *keys])
-        for name in _order(results):
-            w.writerow([name, *(results[name].get(k, "") for k in keys)])
+        w.writerow(["model", "group", *keys])
+        for name in sorted(results, key=lambda n: (_rank(group_of(n)), n)):
+            w.writerow([name, group_of(name), *(results[name].get(k, "") for k in keys)])
 
 
-def plot(results: dict[str, dict[str, float]], path: Path, student_k: int) -> None:
-    """The paper's figure: each metric vs rel-FLOPs (log x) and vs K; ensembles orange,
-    students green, single teachers as faint orange dots, the baseline grey."""
-    cols = [c for c in _present(results) if c[1] != "rel-FLOPs"]
-    ens = sorted((int(n.split("=")[1]), n) for n in results if n.startswith("ensemble-K="))
-    teachers = [n for n in results if n.startswith("teacher-")]
+def _size(group: str, full: int) -> float:
+    """K of a group on the metric-vs-K panels (the student sits at the K it distilled from)."""
+    if group.startswith(("ensemble-K=", "student-K=")):
+        return float(group.split("=")[1])
+    return 1.0 if group in ("teacher", "baseline") else float(full)
+
+
+def _errorbar(ax, xs, summary, groups, key, **style) -> None:
+    pts = [(x, summary[g][key]) for x, g in zip(xs, groups, strict=True) if key in summary[g]]
+    if pts:
+        ax.errorbar(
+            [p[0] for p in pts],
+            [p[1][0] for p in pts],
+            yerr=[p[1][1] for p in pts],
+            capsize=3,
+            **style,
+        )
+
+
+def plot(results: Results, path: Path, num_teachers: int) -> None:
+    """The paper's figure: each metric vs rel-FLOPs (log x, top) and vs K (bottom); ensembles
+    orange, students green, the baseline grey, single teachers as faint orange dots; error bars
+    are the sd over teacher subsets or seeds."""
+    summary = summarise(results)
+    cols = [c for c in _present(summary) if c[1] != "rel-FLOPs"]
+    ens = sorted((g for g in summary if g.startswith("ensemble-K=")), key=_rank)
+    studs = sorted((g for g in summary if g.startswith("student-K=")), key=_rank)
     fig, axes = plt.subplots(2, len(cols), figsize=(3.2 * len(cols), 6.4), squeeze=False)
     for j, (title, key, lower) in enumerate(cols):
-        for row, x_of in enumerate(
-            (lambda n: results[n].get("rel-FLOPs", math.nan), lambda n: _k_of(n, student_k))
-        ):
+        for row in (0, 1):
             ax = axes[row, j]
-            ax.plot([x_of(n) for _, n in ens], [results[n].get(key, math.nan) for _, n in ens],
-                    "o-", color=ORANGE, label="ensemble")  # fmt: skip
-            ax.plot([x_of(n) for n in teachers], [results[n].get(key, math.nan) for n in teachers],
-                    "o", color=ORANGE, alpha=0.3, label="single teacher")  # fmt: skip
-            for name, color in (("student", GREEN), ("baseline", GREY)):
-                if name in results:
-                    ax.plot([x_of(name)], [results[name].get(key, math.nan)], "s", color=color,
-                            label=name)  # fmt: skip
+
+            def x(g: str, row: int = row) -> float:
+                if row == 0:
+                    return summary[g].get("rel-FLOPs", (math.nan,))[0]
+                return _size(g, num_teachers)
+
+            _errorbar(
+                ax, [x(g) for g in ens], summary, ens, key, fmt="o-", color=ORANGE, label="ensemble"
+            )
+            _errorbar(
+                ax,
+                [x(g) for g in studs],
+                summary,
+                studs,
+                key,
+                fmt="s--",
+                color=GREEN,
+                label="student",
+            )
+            if "baseline" in summary:
+                _errorbar(
+                    ax,
+                    [x("baseline")],
+                    summary,
+                    ["baseline"],
+                    key,
+                    fmt="D",
+                    color=GREY,
+                    label="baseline",
+                )
+            singles = [
+                results[n][key] for n in results if group_of(n) == "teacher" and key in results[n]
+            ]
+            ax.plot(
+                [1.0] * len(singles), singles, "o", color=ORANGE, alpha=0.3, label="single teacher"
+            )
             ax.set_xscale("log" if row == 0 else "linear")
             ax.set_xlabel("rel-FLOPs" if row == 0 else "K (teachers)")
             ax.set_title(f"{title} ({'lower' if lower else 'higher'} is better)", fontsize=9)
@@ -116,8 +220,43 @@ def plot(results: dict[str, dict[str, float]], path: Path, student_k: int) -> No
     plt.close(fig)
 
 
-def _k_of(name: str, student_k: int) -> float:
-    """K of a model on the metric-vs-K panel: the student sits at the K it was distilled from."""
-    if name.startswith("ensemble-K="):
-        return float(name.split("=")[1])
-    return float(student_k) if name == "student" else 1.0
+def plot_tau(
+    results: Results, path: Path, main_tau: float, eval_tau: float, num_teachers: int
+) -> bool:
+    """minADE and soft-mAP (brier-minFDE where there is no soft-mAP) vs tau: the students
+    distilled at each tau and the ensemble read at each tau. False when there is no sweep."""
+    summary = summarise(results)
+    studs = {float(g.split("=")[1]): g for g in summary if g.startswith("student-tau=")}
+    ens = {float(g.split("=")[1]): g for g in summary if g.startswith("ensemble-tau=")}
+    if not studs and not ens:
+        return False
+    if f"student-K={num_teachers}" in summary:
+        studs[main_tau] = f"student-K={num_teachers}"
+    if f"ensemble-K={num_teachers}" in summary:
+        ens[eval_tau] = f"ensemble-K={num_teachers}"
+    second = (
+        "soft-mAP/avg" if any("soft-mAP/avg" in m for m in summary.values()) else "brier-minFDE"
+    )
+    fig, axes = plt.subplots(1, 3, figsize=(10, 3.2))
+    for ax, key in zip(axes, ("minADE", second, "NLL"), strict=True):
+        for points, colour, label in ((studs, GREEN, "student"), (ens, ORANGE, "ensemble")):
+            taus = sorted(points)
+            _errorbar(
+                ax,
+                taus,
+                summary,
+                [points[t] for t in taus],
+                key,
+                fmt="o-",
+                color=colour,
+                label=label,
+            )
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("tau")
+        ax.set_title(key, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True

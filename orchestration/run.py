@@ -8,8 +8,11 @@ nothing completed and `K=24` after `K=20` trains 4 teachers:
   1. prepare   raw scenarios -> example shards
   2. teachers  K Wayformers (and the student-sized GT baseline) in parallel, Ray Train
   3. ensemble  tempered, weighted, aggregated teacher mixtures -> distillation shards, Ray Data
-  4. student   L_DistillNLL + w_gt L_gt on the distillation shards, Ray Train
-  5. evaluate  every model on val, Ray Data; table, plots and MLflow runs
+               (one pass per distinct target set of the students below)
+  4. students  L_DistillNLL + w_gt L_gt on the distillation shards, Ray Train: the main students
+               (`distill.from_sizes` x `scaling.seeds`) and the ablation students
+  5. evaluate  every model and ensemble reading (orchestration/study.py) on `eval.split`, Ray
+               Data; tables, plots, example scenes and MLflow runs
 """
 
 from __future__ import annotations
@@ -26,13 +29,14 @@ from typing import Any
 import ray
 from omegaconf import OmegaConf
 
-from orchestration import report
+from orchestration import qualitative, report
 from orchestration.cli import main
 from orchestration.config import Config, fingerprint, to_dict
-from orchestration.ensemble import build_targets
-from orchestration.evaluate import evaluate
+from orchestration.evaluate import check_split, evaluate
 from orchestration.prepare import prepare, summary
-from orchestration.student import train_student
+from orchestration.report import Results
+from orchestration.student import build_all, train_students
+from orchestration.study import group_of, readings, students
 from orchestration.teachers import train_teachers
 from orchestration.tracking import Tracker, resolve_uri
 from orchestration.trainers import Trained
@@ -72,35 +76,41 @@ def _start_ray(cfg: Config) -> None:
 
 
 def _publish(
-    cfg: Config,
-    tracker: Tracker,
-    results: dict[str, dict[str, float]],
-    trained: dict[str, Trained],
+    cfg: Config, tracker: Tracker, results: Results, trained: dict[str, Trained], folder: Path
 ) -> str:
-    """Logs metrics into every model's run, one run per ensemble size, and the artifacts."""
+    """Logs metrics into every model's run and one run per ensemble group, then the artifacts
+    in `folder` (tables, csv, plots, figures, config) into the parent run and `<output>/results`.
+    """
+    split = cfg.eval.split
     for name, metrics in results.items():
-        clean = {f"val/{k}": v for k, v in metrics.items() if v == v}  # drop NaN
         if name in trained:
-            ref = tracker.ref(trained[name].run_id)
-        else:
-            k = int(name.split("=")[1])
-            ref = tracker.child(name, "ensemble", K=k)
-            tracker.finish(ref)
-        ref.log_metrics(clean)
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp)
-        table = report.markdown(results)
-        (folder / "results.md").write_text(table + "\n")
-        report.write_csv(results, folder / "results.csv")
-        report.plot(results, folder / "scaling.png", student_k=cfg.K)
-        (folder / "config.yaml").write_text(OmegaConf.to_yaml(to_dict(cfg)))
-        tracker.log_artifacts(tracker.parent, str(folder))
-        out = Path(cfg.output) / "results" if "://" not in cfg.output else None
-        if out is not None:
-            out.mkdir(parents=True, exist_ok=True)
-            for f in folder.iterdir():
-                (out / f.name).write_bytes(f.read_bytes())
+            tracker.ref(trained[name].run_id).log_metrics(_clean(metrics, split))
+    for group, metrics in report.summarise(results).items():
+        if not group.startswith("ensemble"):
+            continue
+        size = len(next(r.members for r in readings(cfg) if group_of(r.name) == group))
+        ref = tracker.child(group, "ensemble", K=size, replicas=max(v[2] for v in metrics.values()))
+        ref.log_metrics(_clean({k: v[0] for k, v in metrics.items()}, split))
+        ref.log_metrics(_clean({f"sd/{k}": v[1] for k, v in metrics.items()}, split))
+        tracker.finish(ref)
+    table = report.tables(results)
+    (folder / "results.md").write_text(table + "\n")
+    report.write_csv(results, folder / "results.csv")
+    report.plot(results, folder / "scaling.png", num_teachers=cfg.K)
+    report.plot_tau(results, folder / "tau.png", cfg.ensemble.tau, cfg.eval.tau, cfg.K)
+    (folder / "config.yaml").write_text(OmegaConf.to_yaml(to_dict(cfg)))
+    tracker.log_artifacts(tracker.parent, str(folder))
+    if "://" not in cfg.output:
+        out = Path(cfg.output) / "results"
+        out.mkdir(parents=True, exist_ok=True)
+        for f in folder.iterdir():
+            (out / f.name).write_bytes(f.read_bytes())
     return table
+
+
+def _clean(metrics: dict[str, float], split: str) -> dict[str, float]:
+    """`<split>/<metric>` (e.g. `val/minADE`), without NaN (MLflow refuses them)."""
+    return {f"{split}/{k}": v for k, v in metrics.items() if v == v}
 
 
 @contextmanager
@@ -112,12 +122,34 @@ def _stage(name: str) -> Iterator[None]:
     print(f"[{name}] done in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
+def _evaluate(
+    cfg: Config, manifest: dict[str, Any], teachers: list[Trained], models: list[Trained]
+) -> Results:
+    """Scores everything on `eval.split`, or reads the cached scores of the same models."""
+    key = fingerprint(
+        {
+            "teachers": [t.key for t in teachers],
+            "models": {m.name: m.key for m in models},
+            "readings": [asdict(r) for r in readings(cfg)],
+            "eval": {k: v for k, v in asdict(cfg.eval).items() if k != "figures"},
+            "ensemble": asdict(cfg.ensemble),
+        }
+    )
+    cached = f"{cfg.output.rstrip('/')}/eval/{key}.json"
+    results = read_json(cached)
+    if results is None:
+        results = evaluate(cfg, manifest, teachers, models, readings(cfg))
+        write_json(results, cached)
+    return results
+
+
 def run(cfg: Config) -> dict[str, Any]:
     """Runs the five stages; returns the results and where everything went."""
     t0 = time.perf_counter()
     out = data_dir(cfg)
     manifest = prepare(cfg, out)  # 1. prepare
     print(summary(manifest, out), flush=True)
+    check_split(manifest, cfg.eval.split)
     _start_ray(cfg)
     uri = resolve_uri(cfg.mlflow.tracking_uri, cfg.output)
     pipeline = fingerprint(to_dict(cfg))
@@ -130,23 +162,27 @@ def run(cfg: Config) -> dict[str, Any]:
     )
     try:
         with _stage("2/5 teachers"):
-            teachers, baseline = train_teachers(cfg, manifest, tracker)
+            teachers, baselines = train_teachers(cfg, manifest, tracker)
+        plans = students(cfg)
         with _stage("3/5 ensemble"):
-            targets = build_targets(cfg, manifest, teachers)
-        with _stage("4/5 student"):
-            student = train_student(cfg, manifest, targets, tracker)
+            targets = build_all(cfg, manifest, teachers, plans)
+        with _stage("4/5 students"):
+            pupils = train_students(cfg, manifest, plans, targets, tracker)
         with _stage("5/5 evaluate"):
-            models = [m.key for m in (*teachers, student, baseline)]
-            key = fingerprint(
-                {"models": models, "eval": asdict(cfg.eval), "ensemble": asdict(cfg.ensemble)}
-            )
-            cached = f"{cfg.output.rstrip('/')}/eval/{key}.json"
-            results = read_json(cached)
-            if results is None:
-                results = evaluate(cfg, manifest, teachers, student, baseline)
-                write_json(results, cached)
-            trained = {t.name: t for t in (*teachers, student, baseline)}
-            table = _publish(cfg, tracker, results, trained)
+            results = _evaluate(cfg, manifest, teachers, [*baselines, *pupils])
+            trained = {t.name: t for t in (*teachers, *baselines, *pupils)}
+            with tempfile.TemporaryDirectory() as tmp:
+                folder = Path(tmp)
+                main_student = f"student-K={max(cfg.from_sizes())}#0"
+                if cfg.eval.figures:
+                    qualitative.draw(
+                        cfg,
+                        manifest["splits"]["val"],
+                        [t.checkpoint for t in teachers],
+                        trained[main_student].checkpoint,
+                        folder / "scenes.png",
+                    )
+                table = _publish(cfg, tracker, results, trained, folder)
     except BaseException:
         tracker.finish(tracker.parent, "FAILED")
         raise
@@ -160,8 +196,8 @@ def run(cfg: Config) -> dict[str, Any]:
         "run_id": tracker.parent.run_id,
         "targets": targets,
         "teachers": teachers,
-        "student": student,
-        "baseline": baseline,
+        "baselines": baselines,
+        "students": pupils,
         "seconds": time.perf_counter() - t0,
     }
 

@@ -1,6 +1,7 @@
 """Stage 2, teachers: K independent Wayformers (different seeds) trained in parallel by Ray Train,
-plus the GT-only baseline of the student's architecture, so the comparison the paper makes
-(student vs the same architecture trained without distillation) is always there."""
+plus the GT-only baseline of the student's architecture (one per `scaling.seeds`), so the
+comparison the paper makes (student vs the same architecture trained without distillation) is
+always there."""
 
 from __future__ import annotations
 
@@ -69,11 +70,11 @@ def gt_job(cfg: Config, manifest: dict[str, Any], model: WayformerConfig, seed: 
 
 def train_teachers(
     cfg: Config, manifest: dict[str, Any], tracker: Tracker
-) -> tuple[list[Trained], Trained]:
-    """Trains (or reuses) the K teachers and the baseline, all in one parallel pool.
+) -> tuple[list[Trained], list[Trained]]:
+    """Trains (or reuses) the K teachers and `scaling.seeds` baselines, all in one parallel pool.
 
     Returns:
-        The teachers in seed order, and the baseline.
+        The teachers in seed order, and the baselines in seed order.
     """
     data_key = manifest["fingerprint"]
     launches = []
@@ -85,11 +86,13 @@ def train_teachers(
                 failure_marker(cfg.output, key),
                 cfg.train.inject_failure_epoch,
             )
-        launches.append(Launch(f"teacher-{i}", key, job, "teacher", {"seed": seed}))
-    # The baseline shares the student's architecture and seed, hence its initialisation: the
+        launches.append(Launch(f"teacher#{i}", key, job, "teacher", {"seed": seed}))
+    # A baseline shares the student's architecture and seed, hence its initialisation: the
     # student-vs-baseline comparison then isolates the loss. It does not depend on K.
-    key = train_key(cfg, "baseline", data_key, cfg.student, cfg.seed)
-    job = gt_job(cfg, manifest, cfg.student, cfg.seed)
-    launches.append(Launch("baseline", key, job, "baseline", {"seed": cfg.seed}))
+    for r in range(cfg.scaling.seeds):
+        seed = cfg.seed + r
+        key = train_key(cfg, "baseline", data_key, cfg.student, seed)
+        job = gt_job(cfg, manifest, cfg.student, seed)
+        launches.append(Launch(f"baseline#{r}", key, job, "baseline", {"seed": seed}))
     done = fit_all(launches, cfg.train, cfg.output, tracker)
-    return done[:-1], done[-1]
+    return done[: cfg.K], done[cfg.K :]

@@ -54,6 +54,20 @@ def test_every_model_preset_is_valid(name):
         ("data.on_error=ignore", "data.on_error"),
         ("data.dt=-0.1", "data.dt"),
         ("data=av2", "data.root"),
+        ("scaling.sizes=[5]", "scaling.sizes"),  # > K=4
+        ("distill.from_sizes=[0]", "distill.from_sizes"),
+        ("scaling.subsets=0", "scaling.subsets"),
+        ("scaling.seeds=0", "scaling.seeds"),
+        ("scaling.taus=[0]", "scaling.taus"),
+        ("scaling.w_vars=[-1]", "scaling.w_vars"),
+        ("scaling.mappings=[6-6]", "scaling.mappings"),
+        ("scaling.mappings=[6/16/1:1]", "scaling.mappings"),  # 1:1 needs M_T == N_S
+        ("scaling.mappings=[65/6]", "scaling.mappings"),  # > K * N_T = 64
+        ("scaling.mappings=[6/4]", "scaling.mappings"),  # fewer modes than eval reads
+        ("scaling.thresholds=[0]", "scaling.thresholds"),
+        ("scaling.iterations=[-1]", "scaling.iterations"),
+        ("eval.best_of=-1", "eval.best_of"),
+        ("eval.split=a/b", "eval.split"),
     ],
 )
 def test_bad_config_names_the_key(override, key):

@@ -29,9 +29,21 @@ def local_ray():
     ray.shutdown()
 
 
+# A scaling study in miniature: every kind of student and ensemble reading once.
+STUDY = [
+    "scaling.seeds=2",
+    "scaling.subsets=2",
+    "distill.from_sizes=[1,2]",
+    "scaling.taus=[4]",
+    "scaling.w_vars=[0]",
+    "scaling.mappings=[6/6/1:1]",
+    "scaling.thresholds=[1.0]",
+]
+
+
 @pytest.fixture(scope="module")
 def first(tmp_path_factory, mlflow_server):
-    """One tiny K=2 pipeline; later tests rerun it in the same output folder."""
+    """One tiny K=2 study; later tests rerun it in the same output folder."""
     out = tmp_path_factory.mktemp("dag")
     overrides = [
         "K=2",
@@ -40,7 +52,27 @@ def first(tmp_path_factory, mlflow_server):
         f"mlflow.tracking_uri={mlflow_server}",
         "mlflow.experiment=dag-test",
     ]
-    return overrides, run(load(overrides))
+    return overrides, run(load([*overrides, *STUDY]))
+
+
+STUDENTS = {
+    "student-K=1#0",
+    "student-K=1#1",
+    "student-K=2#0",
+    "student-K=2#1",
+    "student-tau=4#0",
+    "student-wvar=0#0",
+    "student-MT=6-NS=6-1:1#0",
+}
+READINGS = {
+    "ensemble-K=1#0",
+    "ensemble-K=1#1",  # two single-teacher subsets
+    "ensemble-K=2#0",  # only one subset of 2 out of 2
+    "ensemble-tau=4#0",
+    "ensemble-thr=1#0",
+    "ensemble-top#0",
+    "ensemble-all#0",
+}
 
 
 def test_every_stage_leaves_its_output(first):
@@ -51,35 +83,45 @@ def test_every_stage_leaves_its_output(first):
     (manifest,) = out.glob("data/synthetic-*/manifest.json")
     assert {p.parent.name for p in manifest.parent.glob("*/shard-*.parquet")} == {"train", "val"}
     # 2. teachers + baseline: finished records with checkpoints on disk
-    assert [t.name for t in done["teachers"]] == ["teacher-0", "teacher-1"]
-    assert len({t.key for t in done["teachers"]}) == 2  # different seeds, different runs
-    for model in (*done["teachers"], done["baseline"], done["student"]):
+    assert [t.name for t in done["teachers"]] == ["teacher#0", "teacher#1"]
+    assert [t.name for t in done["baselines"]] == ["baseline#0", "baseline#1"]
+    models = (*done["teachers"], *done["baselines"], *done["students"])
+    assert len({t.key for t in models}) == len(models)  # seeds, roles, losses: distinct runs
+    for model in models:
         assert (Path(model.checkpoint) / "model.pt").is_file()
         assert (out / "models" / f"{model.key}.json").is_file()
         assert math.isfinite(model.metrics["train_loss"]) and model.metrics["epoch"] == 0
-    # 3. ensemble: distillation shards with M_T-mode targets for every train example
+    # 3. ensemble: distillation shards with M_T-mode targets for every train example; one set
+    # per distinct (teachers, tau, M_T): K=1, K=2, and K=2 at tau=4 (the 1:1 and w_var students
+    # share the main targets)
     targets = done["targets"]
-    table = pq.read_table(targets["folder"])
-    assert table.num_rows == targets["rows"] > 0
+    assert len({t["key"] for t in targets.values()}) == 3
+    assert targets["student-MT=6-NS=6-1:1#0"] is targets["student-K=2#0"]
+    assert targets["student-K=1#0"]["teachers"] == [done["teachers"][0].key]
+    main = targets["student-K=2#0"]
+    table = pq.read_table(main["folder"])
+    assert table.num_rows == main["rows"] > 0
     logits = np.stack(table.column("teacher_logits").to_numpy(zero_copy_only=False))
-    assert logits.shape == (targets["rows"], cfg.ensemble.num_modes)
+    assert logits.shape == (main["rows"], cfg.ensemble.num_modes)
     assert set(TEACHER_KEYS) <= set(table.column_names)
-    # 5. evaluate: finite metrics for every model, ensembles at every size, rel-FLOPs
+    # 5. evaluate: finite metrics for every model and reading, rel-FLOPs
     res = done["results"]
-    assert set(res) == {
-        "teacher-0",
-        "teacher-1",
-        "ensemble-K=1",
-        "ensemble-K=2",
-        "student",
-        "baseline",
-    }
-    for name in ("ensemble-K=2", "student"):
+    assert set(res) == {"teacher#0", "teacher#1", "baseline#0", "baseline#1", *STUDENTS, *READINGS}
+    for name in ("ensemble-K=2#0", "student-K=2#0", "ensemble-all#0"):
         for key in ("minADE", "minFDE", "NLL", "brier-minFDE", "mAP/avg", "MissRate/avg"):
             assert math.isfinite(res[name][key]), (name, key)
-    assert res["ensemble-K=2"]["rel-FLOPs"] == 2.0 and res["teacher-0"]["rel-FLOPs"] == 1.0
-    assert (out / "results" / "results.md").read_text().startswith("| model |")
-    assert (out / "results" / "scaling.png").stat().st_size > 10_000
+    assert res["ensemble-K=2#0"]["rel-FLOPs"] == 2.0 and res["teacher#0"]["rel-FLOPs"] == 1.0
+    # a subset of one teacher at tau 1 is that teacher
+    assert res["ensemble-K=1#1"]["minADE"] == pytest.approx(res["teacher#1"]["minADE"], abs=1e-6)
+    # all K*N modes are more guesses than 6 aggregated ones: never a worse minimum
+    assert res["ensemble-all#0"]["minADE"] <= res["ensemble-K=2#0"]["minADE"] + 1e-6
+    md = (out / "results" / "results.md").read_text()
+    assert md.startswith("**Scaling**")
+    for title in ("Temperature", "DistillNLL", "Mapping", "Aggregation"):
+        assert f"**{title}" in md
+    assert "| ensemble-K=1 | 2 |" in md and "| student-K=2 | 2 |" in md  # mean ± sd rows
+    for png in ("scaling.png", "tau.png", "scenes.png"):
+        assert (out / "results" / png).stat().st_size > 10_000, png
 
 
 def test_mlflow_run_tree(first, mlflow_server):
@@ -91,40 +133,41 @@ def test_mlflow_run_tree(first, mlflow_server):
         [done["experiment_id"]], f"tags.mlflow.parentRunId = '{done['run_id']}'"
     )
     by_name = {r.info.run_name: r for r in runs}
-    assert set(by_name) == {
-        "teacher-0",
-        "teacher-1",
-        "baseline",
-        "student",
-        "ensemble-K=1",
-        "ensemble-K=2",
-    }
+    groups = {"ensemble-K=1", "ensemble-K=2", "ensemble-tau=4", "ensemble-thr=1"}
+    groups |= {"ensemble-top", "ensemble-all"}
+    expected = {"teacher#0", "teacher#1", "baseline#0", "baseline#1", *STUDENTS, *groups}
+    assert set(by_name) == expected
     assert {r.data.tags["stage"] for r in runs} == {"teacher", "baseline", "student", "ensemble"}
     assert by_name["ensemble-K=2"].data.tags["K"] == "2"
-    teacher = by_name["teacher-0"]
+    assert by_name["ensemble-K=1"].data.tags["replicas"] == "2"
+    assert math.isfinite(by_name["ensemble-K=1"].data.metrics["sd/val/minADE"])
+    teacher = by_name["teacher#0"]
     assert teacher.data.tags["seed"] == "0" and "checkpoint" in teacher.data.params
     assert math.isfinite(teacher.data.metrics["val_loss"])  # logged by the Ray worker
-    assert math.isfinite(by_name["student"].data.metrics["val/minADE"])
+    student = by_name["student-tau=4#0"]
+    assert student.data.tags["tau"] == "4.0" and student.data.tags["sweep"] == "tau"
+    assert math.isfinite(student.data.metrics["val/minADE"])
     # metric vs K can be charted from the ensemble runs
     ens = client.search_runs([done["experiment_id"]], "tags.stage = 'ensemble'")
     assert {r.data.tags["K"] for r in ens} >= {"1", "2"}
     artifacts = {a.path for a in client.list_artifacts(done["run_id"])}
-    assert {"results.md", "results.csv", "scaling.png", "config.yaml"} <= artifacts
+    assert {"results.md", "results.csv", "scaling.png", "tau.png", "scenes.png"} <= artifacts
 
 
 def test_rerun_computes_nothing_and_k_plus_one_trains_one_teacher(first):
     overrides, done = first
-    again = run(load(overrides))
-    assert all(t.reused for t in (*again["teachers"], again["baseline"], again["student"]))
-    assert again["targets"]["reused"]
+    again = run(load([*overrides, *STUDY]))
+    models = (*again["teachers"], *again["baselines"], *again["students"])
+    assert all(t.reused for t in models)
+    assert all(t["reused"] for t in again["targets"].values())
     assert again["results"] == done["results"]
 
-    more = run(load([*overrides, "K=3"]))
+    more = run(load([*overrides, "K=3"]))  # without the study: one student, one baseline
     assert [t.reused for t in more["teachers"]] == [True, True, False]
     assert [t.key for t in more["teachers"][:2]] == [t.key for t in done["teachers"]]
-    assert more["baseline"].reused  # the baseline does not depend on K
-    assert not more["targets"]["reused"]  # a new teacher set makes new targets
-    assert "ensemble-K=3" in more["results"]
+    assert more["baselines"][0].reused  # the baseline does not depend on K
+    assert not more["targets"]["student-K=3#0"]["reused"]  # a new teacher set: new targets
+    assert "ensemble-K=3#0" in more["results"]
 
 
 def test_worker_death_restores_from_last_checkpoint(tmp_path):

@@ -1,0 +1,113 @@
+"""ETH/UCY leave-one-out: the whole pipeline once per held-out scene (one Ray, one MLflow
+experiment), then the tables averaged over the five scenes, as the published numbers are.
+
+    python -m orchestration.loo preset=study_eth_ucy
+
+Each scene runs in `<output>/<scene>` with its own results folder and MLflow parent run; the
+averages go to `<output>/results/` and a parent run `loo-...`. The best-of-20 protocol: for each
+pedestrian the minimum over the model's 20 modes (an ensemble's K*20 modes aggregated back to 20)
+of the ADE / FDE, averaged over a scene's agent-windows, then over the five scenes.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchestration import report
+from orchestration.cli import main
+from orchestration.config import ETH_UCY_SCENES, Config, ConfigError, fingerprint, to_dict
+from orchestration.run import run
+from orchestration.tracking import Tracker, resolve_uri
+
+MAIN_GROUPS = ("teacher", "ensemble-K={K}", "student-K={K}", "baseline")
+
+
+def average(summaries: list[report.Summary]) -> report.Summary:
+    """Per group and metric: the mean over scenes of the scene means, and of the scene sds."""
+    out: report.Summary = {}
+    for group in summaries[0]:
+        if not all(group in s for s in summaries):
+            continue
+        out[group] = {}
+        for key in summaries[0][group]:
+            cells = [s[group][key] for s in summaries if key in s[group]]
+            if len(cells) == len(summaries):
+                out[group][key] = (
+                    float(np.mean([c[0] for c in cells])),
+                    float(np.mean([c[1] for c in cells])),
+                    min(c[2] for c in cells),
+                )
+    return out
+
+
+def best_of_table(per_scene: dict[str, report.Summary], groups: list[str], n: int) -> str:
+    """Rows: scenes and AVG; columns: best-of-n ADE / FDE of each group (mean over replicas)."""
+    ade, fde = f"minADE@{n}", f"minFDE@{n}"
+    head = ["scene", *(f"{g} ADE / FDE" for g in groups)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = {**per_scene, "AVG": average(list(per_scene.values()))}
+    for scene, summary in rows.items():
+        cells = []
+        for g in groups:
+            m = summary.get(g, {})
+            cells.append(f"{m[ade][0]:.3f} / {m[fde][0]:.3f}" if ade in m and fde in m else "")
+        lines.append("| " + " | ".join([scene, *cells]) + " |")
+    return "\n".join(lines)
+
+
+def loo(cfg: Config) -> dict[str, Any]:
+    """Runs every held-out scene; returns per-scene results and the averaged tables."""
+    if cfg.data.name != "eth_ucy":
+        raise ConfigError(f"data: leave-one-out is for data=eth_ucy, got {cfg.data.name!r}")
+    uri = resolve_uri(cfg.mlflow.tracking_uri, cfg.output)
+    shared = replace(cfg.mlflow, tracking_uri=uri)
+    per_scene: dict[str, report.Summary] = {}
+    seconds = {}
+    for scene in ETH_UCY_SCENES:
+        c = replace(
+            cfg,
+            data=replace(cfg.data, scene=scene),
+            output=f"{cfg.output.rstrip('/')}/{scene}",
+            mlflow=shared,
+        )
+        print(f"=== leave-one-out: {scene} held out ===", flush=True)
+        done = run(c)
+        per_scene[scene] = report.summarise(done["results"])
+        seconds[scene] = done["seconds"]
+    groups = [g.format(K=cfg.K) for g in MAIN_GROUPS]
+    n = cfg.eval.best_of
+    parts = []
+    if n:
+        parts.append(f"**Best-of-{n} minADE / minFDE [m] on {cfg.eval.split}**\n\n")
+        parts[-1] += best_of_table(per_scene, groups, n)
+    mean = average(list(per_scene.values()))
+    parts.append(report.markdown(mean, f"Average over the five scenes ({cfg.eval.split})"))
+    table = "\n\n".join(parts)
+    tracker = Tracker(uri, cfg.mlflow.experiment, f"loo-K={cfg.K}-{fingerprint(to_dict(cfg))}",
+                      to_dict(cfg), {"K": str(cfg.K), "stage": "loo"})  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        (folder / "loo.md").write_text(table + "\n")
+        tracker.log_artifacts(tracker.parent, str(folder))
+        if "://" not in cfg.output:
+            out = Path(cfg.output) / "results"
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "loo.md").write_text(table + "\n")
+    tracker.parent.log_metrics({f"seconds/{s}": v for s, v in seconds.items()})
+    tracker.finish(tracker.parent)
+    return {"per_scene": per_scene, "table": table, "seconds": seconds}
+
+
+def _job(cfg: Config) -> None:
+    done = loo(cfg)
+    print(f"\nLeave-one-out (K={cfg.K}; {sum(done['seconds'].values()):.0f} s):\n")
+    print(done["table"])
+
+
+if __name__ == "__main__":
+    main(_job, "orchestration.loo", __doc__)

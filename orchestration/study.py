@@ -1,0 +1,154 @@
+"""The scaling study as plain data: which students to distill and which ensembles to read.
+
+Every trained or read model has a name `<group>#<replica>`: replicas of one group differ only by
+seed (students, the baseline, the teachers) or by the subset of teachers (ensembles), so a group's
+spread over its replicas is the noise every gain is read against. Groups:
+
+    teacher              the K teachers (replica = teacher index)
+    ensemble-K=k         k teachers, tempered with eval.tau, mixed, reduced to eval.num_modes;
+                         one replica per teacher subset (disjoint first, then random)
+    baseline             the student's architecture trained on the ground truth only
+    student-K=k          distilled from the first k teachers (k = 1: self-distillation)
+    student-tau=t, student-wvar=w, student-MT=m-NS=n[-1:1]   ablation students (from all K)
+    ensemble-tau=t, ensemble-thr=d, ensemble-iters=i, ensemble-top, ensemble-all
+                         the K ensemble read another way (eval only)
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, replace
+
+from models.presets import WayformerConfig
+from orchestration.config import (
+    Config,
+    DistillConfig,
+    EnsembleConfig,
+    parse_mapping,
+)
+
+
+def group_of(name: str) -> str:
+    """`student-K=8#1` -> `student-K=8`."""
+    return name.split("#")[0]
+
+
+@dataclass(frozen=True)
+class StudentPlan:
+    """One student to distill: from which teachers, with which targets, loss and architecture."""
+
+    name: str
+    size: int  # distilled from the first `size` teachers
+    seed: int
+    ensemble: EnsembleConfig  # how the targets are built (tau, M_T)
+    distill: DistillConfig
+    model: WayformerConfig  # the architecture (N_S modes)
+    sweep: str  # "" for the main students, else the ablation: tau, w_var, mapping
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One way of reading an ensemble in evaluation."""
+
+    name: str
+    members: tuple[int, ...]  # teacher indices
+    tau: float
+    method: str  # aggregate, endpoint_nms, top, or all (every K*N mode scored)
+    threshold: float
+    iterations: int
+    sweep: str = ""
+
+
+def subsets(num_teachers: int, size: int, count: int, seed: int) -> list[tuple[int, ...]]:
+    """Up to `count` distinct subsets of `size` teachers: disjoint ones first, then random.
+
+    Fewer come back when fewer distinct subsets exist (e.g. size == num_teachers: one).
+    """
+    out = [tuple(range(i * size, (i + 1) * size)) for i in range(num_teachers // size)][:count]
+    rng = random.Random(seed * 1000 + size)
+    seen, tries = set(out), 0
+    while len(out) < count and tries < 100 * count:
+        tries += 1
+        pick = tuple(sorted(rng.sample(range(num_teachers), size)))
+        if pick not in seen:
+            seen.add(pick)
+            out.append(pick)
+    return out
+
+
+def students(cfg: Config) -> list[StudentPlan]:
+    """The main students (`distill.from_sizes` x `scaling.seeds`) and the ablation students."""
+    sc, e, d = cfg.scaling, cfg.ensemble, cfg.distill
+    seeds = [cfg.seed + s for s in range(sc.seeds)]
+    plans = [
+        StudentPlan(
+            f"student-K={k}#{r}", k, seed, replace(e, weights=e.weights[:k]), d, cfg.student, ""
+        )
+        for k in cfg.from_sizes()
+        for r, seed in enumerate(seeds)
+    ]
+    for tau in sc.taus:
+        if tau != e.tau:
+            plans.append(
+                StudentPlan(
+                    f"student-tau={tau:g}#0",
+                    cfg.K,
+                    cfg.seed,
+                    replace(e, tau=tau),
+                    d,
+                    cfg.student,
+                    "tau",
+                )
+            )
+    for w_var in sc.w_vars:
+        plans.append(
+            StudentPlan(
+                f"student-wvar={w_var:g}#0",
+                cfg.K,
+                cfg.seed,
+                e,
+                replace(d, form="sampled", w_var=w_var),
+                cfg.student,
+                "w_var",
+            )
+        )
+    for text in sc.mappings:
+        m_t, n_s, one = parse_mapping(text)
+        form = "one_to_one" if one else ("mean" if d.form == "one_to_one" else d.form)
+        if (m_t, n_s, form) == (e.num_modes, cfg.student.num_modes, d.form):
+            continue  # that is the main student
+        name = f"student-MT={m_t}-NS={n_s}{'-1:1' if one else ''}#0"
+        plans.append(
+            StudentPlan(
+                name,
+                cfg.K,
+                cfg.seed,
+                replace(e, num_modes=m_t),
+                replace(d, form=form),
+                replace(cfg.student, num_modes=n_s),
+                "mapping",
+            )
+        )
+    return plans
+
+
+def readings(cfg: Config) -> list[Reading]:
+    """Every ensemble size over its subsets, and the full ensemble read the ablations' ways."""
+    e, ev, sc = cfg.ensemble, cfg.eval, cfg.scaling
+    out = [
+        Reading(f"ensemble-K={k}#{r}", members, ev.tau, e.method, e.threshold, e.iterations)
+        for k in cfg.eval_sizes()
+        for r, members in enumerate(subsets(cfg.K, k, sc.subsets, cfg.seed))
+    ]
+    full = tuple(range(cfg.K))
+    base = Reading("", full, ev.tau, e.method, e.threshold, e.iterations)
+    variants = [(f"ensemble-tau={t:g}#0", {"tau": t}, "tau") for t in sc.taus]
+    variants += [(f"ensemble-thr={t:g}#0", {"threshold": t}, "aggregation") for t in sc.thresholds]
+    variants += [(f"ensemble-iters={i}#0", {"iterations": i}, "aggregation") for i in sc.iterations]
+    if sc.thresholds or sc.iterations:
+        variants += [
+            ("ensemble-top#0", {"method": "top"}, "aggregation"),
+            ("ensemble-all#0", {"method": "all"}, "aggregation"),
+        ]
+    out += [replace(base, name=name, sweep=sweep, **change) for name, change, sweep in variants]
+    return out

@@ -1,0 +1,97 @@
+"""The study's plan: which students, which ensemble readings, and how results are summarised."""
+
+import math
+
+import numpy as np
+import pytest
+
+from orchestration.config import load
+from orchestration.qualitative import pick
+from orchestration.report import summarise, tables
+from orchestration.study import group_of, readings, students, subsets
+
+
+@pytest.mark.parametrize(
+    ("n", "size", "count"), [(8, 1, 4), (8, 2, 4), (8, 4, 4), (8, 8, 4), (5, 2, 6)]
+)
+def test_subsets_are_distinct_disjoint_first(n, size, count):
+    out = subsets(n, size, count, seed=0)
+    assert len(out) == min(count, math.comb(n, size))
+    assert len(set(out)) == len(out)
+    assert all(len(s) == size and len(set(s)) == size and max(s) < n for s in out)
+    disjoint = out[: n // size]
+    used = [i for s in disjoint for i in s]
+    assert len(used) == len(set(used))  # the first n // size subsets share no teacher
+    assert subsets(n, size, count, seed=0) == out  # deterministic
+
+
+def test_default_plan_is_one_student_and_the_powers_of_two():
+    cfg = load([])
+    (plan,) = students(cfg)
+    assert (plan.name, plan.size, plan.sweep) == ("student-K=4#0", 4, "")
+    assert [r.name for r in readings(cfg)] == ["ensemble-K=1#0", "ensemble-K=2#0", "ensemble-K=4#0"]
+
+
+def test_study_plan_covers_every_sweep():
+    cfg = load(
+        [
+            "K=8",
+            "scaling.seeds=2",
+            "scaling.subsets=3",
+            "distill.from_sizes=[1,8]",
+            "scaling.taus=[1,8,16]",
+            "scaling.w_vars=[0,0.5]",
+            "scaling.mappings=[6/6,6/6/1:1,16/6,16/16/1:1]",
+            "scaling.thresholds=[1,3]",
+            "scaling.iterations=[0]",
+        ]
+    )
+    plans = {p.name: p for p in students(cfg)}
+    assert {n for n in plans if n.startswith("student-K=")} == {
+        "student-K=1#0", "student-K=1#1", "student-K=8#0", "student-K=8#1"
+    }  # fmt: skip
+    assert plans["student-K=1#1"].seed == cfg.seed + 1 and plans["student-K=1#1"].size == 1
+    # tau=8 is the main student; 6/6 learned is the main student too
+    assert {n for n in plans if "tau" in n} == {"student-tau=1#0", "student-tau=16#0"}
+    assert plans["student-tau=16#0"].ensemble.tau == 16 and plans["student-tau=16#0"].size == 8
+    assert plans["student-wvar=0#0"].distill.form == "sampled"
+    assert plans["student-wvar=0.5#0"].distill.w_var == 0.5
+    assert {n for n in plans if n.startswith("student-MT=")} == {
+        "student-MT=6-NS=6-1:1#0", "student-MT=16-NS=6#0", "student-MT=16-NS=16-1:1#0"
+    }  # fmt: skip
+    big = plans["student-MT=16-NS=16-1:1#0"]
+    assert (big.ensemble.num_modes, big.model.num_modes, big.distill.form) == (16, 16, "one_to_one")
+    reads = {r.name: r for r in readings(cfg)}
+    assert [n for n in reads if n.startswith("ensemble-K=8")] == ["ensemble-K=8#0"]
+    assert len([n for n in reads if n.startswith("ensemble-K=2#")]) == 3
+    assert reads["ensemble-tau=16#0"].tau == 16 and reads["ensemble-tau=1#0"].tau == 1
+    assert reads["ensemble-thr=3#0"].threshold == 3 and reads["ensemble-iters=0#0"].iterations == 0
+    assert reads["ensemble-all#0"].method == "all" and reads["ensemble-top#0"].method == "top"
+    assert all(len(r.members) == 8 for n, r in reads.items() if not n.startswith("ensemble-K="))
+
+
+def test_summary_is_mean_and_sd_over_replicas():
+    results = {
+        "teacher#0": {"minADE": 1.0},
+        "teacher#1": {"minADE": 3.0, "NLL": 5.0},
+        "ensemble-K=2#0": {"minADE": 0.5},
+        "student-K=2#0": {"minADE": float("nan")},
+        "student-tau=4#0": {"minADE": 2.0},
+    }
+    summary = summarise(results)
+    assert summary["teacher"]["minADE"] == (2.0, 1.0, 2)
+    assert summary["teacher"]["NLL"] == (5.0, 0.0, 1)
+    assert "minADE" not in summary["student-K=2"]  # NaN replicas are left out
+    assert list(summary) == ["teacher", "ensemble-K=2", "student-K=2", "student-tau=4"]
+    md = tables(results)
+    assert "| teacher | 2 | 2.000 ± 1.000 |" in md
+    assert "**Temperature" in md and "**Mapping" not in md
+    assert group_of("student-MT=16-NS=6-1:1#3") == "student-MT=16-NS=6-1:1"
+
+
+def test_qualitative_pick_spreads_over_scenarios():
+    valid = np.ones((10, 3), dtype=np.uint8)
+    valid[1, 2] = 0  # an incomplete future is never drawn
+    batch = {"fut_valid": valid, "scenario_id": np.array(list("aabbccddee"), dtype=object)}
+    assert pick(batch, 3) == [0, 4, 8]
+    assert pick(batch, 10) == [0, 2, 4, 6, 8]
