@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from typing import Any
 
@@ -166,6 +167,8 @@ class ScalingConfig:
     mappings: list[str] = field(default_factory=list)  # "M_T/N_S" (learned) or "M_T/N_S/1:1"
     thresholds: list[float] = field(default_factory=list)  # ensemble-K aggregated with each
     iterations: list[int] = field(default_factory=list)  # ensemble-K refined this many times
+    scenes: list[str] = field(default_factory=lambda: list(ETH_UCY_SCENES))  # held out in turn
+    # by `python -m orchestration.loo`
 
 
 @dataclass
@@ -277,8 +280,9 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
             "iterations": [0, 2, 8],
         },
     },
-    # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics); run per held-out scene by
-    # `python -m orchestration.loo preset=study_eth_ucy`.
+    # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics), sized to run the five held-out
+    # scenes on 2 CPUs in under an hour: `python -m orchestration.loo preset=study_eth_ucy`.
+    # Seed noise is read from the 4 teachers and the ensemble subsets (one seed per student).
     "study_eth_ucy": {
         "defaults": [{"override /data": "eth_ucy"}],
         "K": 4,
@@ -289,7 +293,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "ensemble": {"num_modes": 20, "threshold": 0.5},
         "eval": {"best_of": 20},
         "distill": {"from_sizes": [1, 4]},
-        "scaling": {"sizes": [1, 2, 4], "subsets": 2, "seeds": 2, "thresholds": [0.25, 0.5, 1]},
+        "scaling": {"sizes": [1, 2, 4], "subsets": 2, "thresholds": [0.25, 0.5, 1]},
     },
 }
 
@@ -461,6 +465,11 @@ def _check_study(cfg: Config) -> None:
             key,
             f"sizes must be in [1, K={cfg.K}], got {sizes}",
         )
+    _check(
+        bool(sc.scenes) and set(sc.scenes) <= set(ETH_UCY_SCENES),
+        "scaling.scenes",
+        f"must be among {', '.join(ETH_UCY_SCENES)}, got {sc.scenes}",
+    )
     _check(sc.subsets >= 1, "scaling.subsets", f"must be >= 1, got {sc.subsets}")
     _check(sc.seeds >= 1, "scaling.seeds", f"must be >= 1, got {sc.seeds}")
     _check(all(t > 0 for t in sc.taus), "scaling.taus", f"must be > 0, got {sc.taus}")
@@ -509,7 +518,15 @@ def load(overrides: list[str] | tuple[str, ...] = (), config_name: str = "config
         cfg = OmegaConf.to_object(raw)
     except (HydraException, OmegaConfBaseException) as err:
         raise ConfigError(_one_line(err.__cause__ or err)) from err
+    # Ray workers run in another directory: local paths must be absolute before they travel.
+    cfg.output = _absolute(cfg.output)
+    cfg.data.root = _absolute(cfg.data.root) if cfg.data.root else ""
     return validate(cfg)
+
+
+def _absolute(path: str) -> str:
+    """A local path made absolute; URIs (`s3://...`) unchanged."""
+    return path if "://" in path else os.path.abspath(path)
 
 
 def fingerprint(node: Any) -> str:

@@ -119,10 +119,10 @@ class EvalActor:
                 "NLL": torch.where(has_future, -scored.log_prob(gt, valid), nan),
                 "NLL-all-modes": torch.where(has_future, -full.log_prob(gt, valid), nan),
             }
-            if s.best_of and full.num_modes >= s.best_of and scored is not full:
+            if s.best_of and full.num_modes >= s.best_of:
                 best = reduce_modes(full, s.best_of, s.method, s.threshold, s.iterations)
-                columns[f"minADE@{s.best_of}"] = min_ade(best.mean, gt, valid)
-                columns[f"minFDE@{s.best_of}"] = min_fde(best.mean, gt, valid)
+                columns[f"minADE-best{s.best_of}"] = min_ade(best.mean, gt, valid)
+                columns[f"minFDE-best{s.best_of}"] = min_fde(best.mean, gt, valid)
             for key, value in columns.items():
                 out[f"{name}|{key}"] = value.double().numpy()
             # The WOMD report reads at most max_predictions modes (6): not the all-modes reading.

@@ -1,7 +1,7 @@
 """ETH/UCY leave-one-out: the whole pipeline once per held-out scene (one Ray, one MLflow
 experiment), then the tables averaged over the five scenes, as the published numbers are.
 
-    python -m orchestration.loo preset=study_eth_ucy
+    python -m orchestration.loo preset=study_eth_ucy [scaling.scenes=[eth,zara1]]
 
 Each scene runs in `<output>/<scene>` with its own results folder and MLflow parent run; the
 averages go to `<output>/results/` and a parent run `loo-...`. The best-of-20 protocol: for each
@@ -20,7 +20,7 @@ import numpy as np
 
 from orchestration import report
 from orchestration.cli import main
-from orchestration.config import ETH_UCY_SCENES, Config, ConfigError, fingerprint, to_dict
+from orchestration.config import Config, ConfigError, fingerprint, to_dict
 from orchestration.run import run
 from orchestration.tracking import Tracker, resolve_uri
 
@@ -47,7 +47,7 @@ def average(summaries: list[report.Summary]) -> report.Summary:
 
 def best_of_table(per_scene: dict[str, report.Summary], groups: list[str], n: int) -> str:
     """Rows: scenes and AVG; columns: best-of-n ADE / FDE of each group (mean over replicas)."""
-    ade, fde = f"minADE@{n}", f"minFDE@{n}"
+    ade, fde = f"minADE-best{n}", f"minFDE-best{n}"
     head = ["scene", *(f"{g} ADE / FDE" for g in groups)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     rows = {**per_scene, "AVG": average(list(per_scene.values()))}
@@ -68,7 +68,7 @@ def loo(cfg: Config) -> dict[str, Any]:
     shared = replace(cfg.mlflow, tracking_uri=uri)
     per_scene: dict[str, report.Summary] = {}
     seconds = {}
-    for scene in ETH_UCY_SCENES:
+    for scene in cfg.scaling.scenes:
         c = replace(
             cfg,
             data=replace(cfg.data, scene=scene),
@@ -86,7 +86,8 @@ def loo(cfg: Config) -> dict[str, Any]:
         parts.append(f"**Best-of-{n} minADE / minFDE [m] on {cfg.eval.split}**\n\n")
         parts[-1] += best_of_table(per_scene, groups, n)
     mean = average(list(per_scene.values()))
-    parts.append(report.markdown(mean, f"Average over the five scenes ({cfg.eval.split})"))
+    title = f"Average over {len(per_scene)} held-out scenes ({cfg.eval.split})"
+    parts.append(report.markdown(mean, title))
     table = "\n\n".join(parts)
     tracker = Tracker(uri, cfg.mlflow.experiment, f"loo-K={cfg.K}-{fingerprint(to_dict(cfg))}",
                       to_dict(cfg), {"K": str(cfg.K), "stage": "loo"})  # fmt: skip

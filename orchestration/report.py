@@ -1,7 +1,7 @@
 """Results as a person reads them: a table (stdout, markdown, csv) and the paper's plots.
 
-Columns follow the paper's table: 6-mode minADE / minFDE (every future step), best-of-20 where
-`eval.best_of=20`, the WOMD miss rate, overlap, mAP and soft-mAP (where the data is 10 Hz),
+Columns follow the paper's table: 6-mode minADE / minFDE (every future step), best-of-N where
+`eval.best_of=N`, the WOMD miss rate, overlap, mAP and soft-mAP (where the data is 10 Hz),
 brier-minFDE and the AV2 2 m miss rate, the NLL of the ground truth under the scored mixture and
 under the model's full mixture, and rel-FLOPs against one teacher. Rows are groups of replicas
 (`study.group_of`): mean ± sd over seeds or teacher subsets.
@@ -25,8 +25,6 @@ from orchestration.study import group_of
 COLUMNS = (
     ("minADE", "minADE", True),
     ("minFDE", "minFDE", True),
-    ("minADE@20", "minADE@20", True),
-    ("minFDE@20", "minFDE@20", True),
     ("MR", "MissRate/avg", True),
     ("overlap", "OverlapRate/avg", True),
     ("mAP", "mAP/avg", False),
@@ -98,7 +96,11 @@ def summarise(results: Results) -> Summary:
 
 
 def _present(summary: Summary) -> list[tuple[str, str, bool]]:
-    return [c for c in COLUMNS if any(c[1] in r for r in summary.values())]
+    """The columns with a value somewhere; best-of-N (`eval.best_of`) after minADE / minFDE."""
+    keys = {k for r in summary.values() for k in r}
+    best = [(k, k, True) for k in sorted(keys) if k.startswith(("minADE-best", "minFDE-best"))]
+    cols = [c for c in COLUMNS if c[1] in keys]
+    return cols[:2] + best + cols[2:]
 
 
 def _cell(value: tuple[float, float, int] | None) -> str:

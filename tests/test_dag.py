@@ -107,9 +107,11 @@ def test_every_stage_leaves_its_output(first):
     # 5. evaluate: finite metrics for every model and reading, rel-FLOPs
     res = done["results"]
     assert set(res) == {"teacher#0", "teacher#1", "baseline#0", "baseline#1", *STUDENTS, *READINGS}
-    for name in ("ensemble-K=2#0", "student-K=2#0", "ensemble-all#0"):
+    for name in ("ensemble-K=2#0", "student-K=2#0"):
         for key in ("minADE", "minFDE", "NLL", "brier-minFDE", "mAP/avg", "MissRate/avg"):
             assert math.isfinite(res[name][key]), (name, key)
+    # all K*N = 12 modes: more than the WOMD report reads (6), so only the displacement metrics
+    assert math.isfinite(res["ensemble-all#0"]["minADE"]) and "mAP/avg" not in res["ensemble-all#0"]
     assert res["ensemble-K=2#0"]["rel-FLOPs"] == 2.0 and res["teacher#0"]["rel-FLOPs"] == 1.0
     # a subset of one teacher at tau 1 is that teacher
     assert res["ensemble-K=1#1"]["minADE"] == pytest.approx(res["teacher#1"]["minADE"], abs=1e-6)

@@ -1,0 +1,81 @@
+"""ETH/UCY leave-one-out: the averaged tables, and the driver end to end on cut-down files."""
+
+import math
+import shutil
+
+import pytest
+import ray
+
+from orchestration.config import load
+from orchestration.loo import average, best_of_table, loo
+
+
+def test_average_is_over_scenes_and_keeps_common_cells():
+    a = {
+        "teacher": {"minADE-best20": (1.0, 0.1, 4), "NLL": (2.0, 0.0, 4)},
+        "only-a": {"x": (1, 0, 1)},
+    }
+    b = {"teacher": {"minADE-best20": (3.0, 0.3, 4)}}
+    mean = average([a, b])
+    assert mean == {"teacher": {"minADE-best20": (2.0, 0.2, 4)}}  # NLL and only-a: not in both
+    table = best_of_table({"eth": a, "zara1": b}, ["teacher"], 20)
+    assert "| eth |  |" in table  # no FDE: no cell
+    lines = table.splitlines()
+    assert lines[0] == "| scene | teacher ADE / FDE |" and lines[-1].startswith("| AVG |")
+
+
+@pytest.fixture()
+def small_eth_ucy(shared_data, tmp_path):
+    """The first 300 rows of every file (tmp copies, never in the repo): a few dozen windows."""
+    root = tmp_path / "eth_ucy"
+    for src in (shared_data / "eth_ucy").glob("*/*/*.txt"):
+        dst = root / src.relative_to(shared_data / "eth_ucy")
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_text("".join(src.open().readlines()[:300]))
+    assert len(list(root.glob("*/test/*.txt"))) >= 5
+    yield root
+    shutil.rmtree(root)
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_loo_two_scenes_end_to_end(small_eth_ucy, tmp_path):
+    cfg = load(
+        [
+            "preset=study_eth_ucy",
+            "model=tiny",
+            "student=tiny",
+            "train.epochs=1",
+            "train.batch_size=32",
+            "train.val_examples=64",
+            f"data.root={small_eth_ucy}",
+            "K=2",
+            "model.num_modes=8",
+            "student.num_modes=8",
+            "ensemble.num_modes=8",
+            "eval.best_of=8",
+            "distill.from_sizes=[2]",
+            "scaling.sizes=[1,2]",
+            "scaling.seeds=1",
+            "scaling.thresholds=[]",
+            "scaling.scenes=[eth,zara1]",
+            "eval.figures=1",
+            f"output={tmp_path / 'out'}",
+        ]
+    )
+    try:
+        done = loo(cfg)
+    finally:
+        ray.shutdown()
+    assert set(done["per_scene"]) == {"eth", "zara1"}
+    for summary in done["per_scene"].values():
+        for group in ("teacher", "ensemble-K=2", "student-K=2", "baseline"):
+            ade, fde = summary[group]["minADE-best8"][0], summary[group]["minFDE-best8"][0]
+            assert math.isfinite(ade) and 0 < ade <= fde, group
+            # more modes can only help the best guess
+            assert ade <= summary[group]["minADE"][0] + 1e-6
+        assert "mAP/avg" not in summary["teacher"]  # 2.5 Hz data: no WOMD report
+    text = (tmp_path / "out" / "results" / "loo.md").read_text()
+    assert "Best-of-8" in text and "| AVG |" in text and "| zara1 |" in text
+    for scene in ("eth", "zara1"):
+        assert (tmp_path / "out" / scene / "results" / "results.md").is_file()
