@@ -281,10 +281,15 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         },
     },
     # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics), sized to run the five held-out
-    # scenes on 2 CPUs in under an hour: `python -m orchestration.loo preset=study_eth_ucy`.
-    # Seed noise is read from the 4 teachers and the ensemble subsets (one seed per student).
+    # scenes on 2 CPUs in well under an hour: `python -m orchestration.loo preset=study_eth_ucy`.
+    # Teachers of the `student` size (~30k windows per scene), students `tiny`; seed noise is
+    # read from the 4 teachers and the ensemble subsets (one seed per student).
     "study_eth_ucy": {
-        "defaults": [{"override /data": "eth_ucy"}],
+        "defaults": [
+            {"override /data": "eth_ucy"},
+            {"override /model": "student"},
+            {"override /student": "tiny"},
+        ],
         "K": 4,
         "data": {"root": "../shared/data/eth_ucy"},
         "model": {"num_modes": 20},

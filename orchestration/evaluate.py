@@ -11,8 +11,9 @@ the result does not depend on how Ray batched the data.
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -79,27 +80,22 @@ class EvalActor:
 
     def _scored(
         self, inputs: dict[str, torch.Tensor]
-    ) -> Iterator[tuple[str, TrajectoryMixture, TrajectoryMixture]]:
-        """(name, full mixture, the mixture scored) for every model and reading."""
+    ) -> Iterator[tuple[str, TrajectoryMixture, Callable[[int], TrajectoryMixture] | None]]:
+        """(name, full mixture, its reduction to n modes) for every model and reading; the
+        reduction is None for the all-modes reading, which is scored as it is."""
         s = self.spec
         members = self.teachers.member_outputs(inputs)
         single = {f"teacher#{i}": m for i, m in enumerate(members)}
         single.update({name: model(inputs) for name, model in self.models.items()})
         for name, full in single.items():
-            yield name, full, reduce_modes(full, s.num_modes, s.method, s.threshold, s.iterations)
+            yield name, full, partial(_reduce, full, s.method, s.threshold, s.iterations)
         tempered: dict[float, list[TrajectoryMixture]] = {}
         for r in s.readings:
             if r.tau not in tempered:
                 tempered[r.tau] = [m.with_temperature(r.tau) for m in members]
             full = TrajectoryMixture.combine([tempered[r.tau][i] for i in r.members])
-            if r.method == "all":
-                yield r.name, full, full
-            else:
-                yield (
-                    r.name,
-                    full,
-                    reduce_modes(full, s.num_modes, r.method, r.threshold, r.iterations),
-                )
+            reduce = partial(_reduce, full, r.method, r.threshold, r.iterations)
+            yield r.name, full, None if r.method == "all" else reduce
 
     @torch.no_grad()
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -109,7 +105,8 @@ class EvalActor:
         has_future = valid.any(-1)
         s = self.spec
         out: dict[str, np.ndarray] = {}
-        for name, full, scored in self._scored(inputs):
+        for name, full, reduce in self._scored(inputs):
+            scored = reduce(s.num_modes) if reduce else full
             nan = torch.full_like(has_future, float("nan"), dtype=torch.float32)
             columns = {
                 "minADE": min_ade(scored.mean, gt, valid),
@@ -119,8 +116,8 @@ class EvalActor:
                 "NLL": torch.where(has_future, -scored.log_prob(gt, valid), nan),
                 "NLL-all-modes": torch.where(has_future, -full.log_prob(gt, valid), nan),
             }
-            if s.best_of and full.num_modes >= s.best_of:
-                best = reduce_modes(full, s.best_of, s.method, s.threshold, s.iterations)
+            if s.best_of and full.num_modes >= s.best_of and reduce:
+                best = reduce(s.best_of)
                 columns[f"minADE-best{s.best_of}"] = min_ade(best.mean, gt, valid)
                 columns[f"minFDE-best{s.best_of}"] = min_fde(best.mean, gt, valid)
             for key, value in columns.items():
@@ -155,6 +152,12 @@ class EvalActor:
             overlap=overlap,
         )
         return acc.state()
+
+
+def _reduce(
+    full: TrajectoryMixture, method: str, threshold: float, iterations: int, num_modes: int
+) -> TrajectoryMixture:
+    return reduce_modes(full, num_modes, method, threshold, iterations)
 
 
 def check_split(manifest: dict[str, Any], split: str) -> None:

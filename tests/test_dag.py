@@ -142,7 +142,7 @@ def test_mlflow_run_tree(first, mlflow_server):
     assert {r.data.tags["stage"] for r in runs} == {"teacher", "baseline", "student", "ensemble"}
     assert by_name["ensemble-K=2"].data.tags["K"] == "2"
     assert by_name["ensemble-K=1"].data.tags["replicas"] == "2"
-    assert math.isfinite(by_name["ensemble-K=1"].data.metrics["sd/val/minADE"])
+    assert math.isfinite(by_name["ensemble-K=1"].data.metrics["val/sd/minADE"])
     teacher = by_name["teacher#0"]
     assert teacher.data.tags["seed"] == "0" and "checkpoint" in teacher.data.params
     assert math.isfinite(teacher.data.metrics["val_loss"])  # logged by the Ray worker
