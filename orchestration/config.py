@@ -262,7 +262,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
     },
-    # The scaling study of the README on the synthetic world (about 45 minutes on 2 CPUs):
+    # The scaling study of the README on the synthetic world (1 h 30 min measured on 2 shared CPUs):
     # K=8 CPU teachers, students from 1, 4 and 8 of them, two seeds of every student and of the
     # baseline, each ensemble size over 4 teacher subsets, and the appendix's ablations.
     "study": {

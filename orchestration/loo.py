@@ -4,9 +4,10 @@ experiment), then the tables averaged over the five scenes, as the published num
     python -m orchestration.loo preset=study_eth_ucy [scaling.scenes=[eth,zara1]]
 
 Each scene runs in `<output>/<scene>` with its own results folder and MLflow parent run; the
-averages go to `<output>/results/` and a parent run `loo-...`. The best-of-20 protocol: for each
-pedestrian the minimum over the model's 20 modes (an ensemble's K*20 modes aggregated back to 20)
-of the ADE / FDE, averaged over a scene's agent-windows, then over the five scenes.
+averages go to `<output>/results/loo-<split>.md` and a parent run `loo-...`. The best-of-20
+protocol: for each pedestrian the minimum over the model's 20 modes (an ensemble's K*20 modes
+aggregated back to 20) of the ADE / FDE, averaged over a scene's agent-windows, then over the
+held-out scenes.
 """
 
 from __future__ import annotations
@@ -93,12 +94,13 @@ def loo(cfg: Config) -> dict[str, Any]:
                       to_dict(cfg), {"K": str(cfg.K), "stage": "loo"})  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        (folder / "loo.md").write_text(table + "\n")
+        name = f"loo-{cfg.eval.split}.md"
+        (folder / name).write_text(table + "\n")
         tracker.log_artifacts(tracker.parent, str(folder))
         if "://" not in cfg.output:
             out = Path(cfg.output) / "results"
             out.mkdir(parents=True, exist_ok=True)
-            (out / "loo.md").write_text(table + "\n")
+            (out / name).write_text(table + "\n")
     tracker.parent.log_metrics({f"seconds/{s}": v for s, v in seconds.items()})
     tracker.finish(tracker.parent)
     return {"per_scene": per_scene, "table": table, "seconds": seconds}

@@ -100,8 +100,8 @@ def _publish(
     report.plot_tau(results, folder / "tau.png", cfg.ensemble.tau, cfg.eval.tau, cfg.K)
     (folder / "config.yaml").write_text(OmegaConf.to_yaml(to_dict(cfg)))
     tracker.log_artifacts(tracker.parent, str(folder))
-    if "://" not in cfg.output:
-        out = Path(cfg.output) / "results"
+    if "://" not in cfg.output:  # results/ for val; results-<split>/ for another split
+        out = Path(cfg.output) / ("results" if split == "val" else f"results-{split}")
         out.mkdir(parents=True, exist_ok=True)
         for f in folder.iterdir():
             (out / f.name).write_bytes(f.read_bytes())

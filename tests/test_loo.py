@@ -75,7 +75,7 @@ def test_loo_two_scenes_end_to_end(small_eth_ucy, tmp_path):
             # more modes can only help the best guess
             assert ade <= summary[group]["minADE"][0] + 1e-6
         assert "mAP/avg" not in summary["teacher"]  # 2.5 Hz data: no WOMD report
-    text = (tmp_path / "out" / "results" / "loo.md").read_text()
+    text = (tmp_path / "out" / "results" / "loo-val.md").read_text()
     assert "Best-of-8" in text and "| AVG |" in text and "| zara1 |" in text
     for scene in ("eth", "zara1"):
         assert (tmp_path / "out" / scene / "results" / "results.md").is_file()
