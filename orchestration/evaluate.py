@@ -192,7 +192,6 @@ def evaluate(
     Returns:
         model name -> metric name -> value (per-example means, the WOMD report where it
         applies, and `rel-FLOPs`).
-
     """
     e, ev = cfg.ensemble, cfg.eval
     spec = EvalSpec(
@@ -207,10 +206,9 @@ def evaluate(
         womd=womd_config(cfg.data.dt),
     )
     check_split(manifest, ev.split)
-    val = manifest["splits"][ev.split]
-    val = manifest["splits"]["val"]
+    scored = manifest["splits"][ev.split]
     ds = map_split(
-        val,
+        scored,
         [*INPUT_KEYS, *_EVAL_KEYS],
         EvalActor,
         {"spec": spec, "dt": cfg.data.dt},
@@ -237,7 +235,7 @@ def evaluate(
         results[name][kind] = float(np.nanmean(np.concatenate(parts)))
     for name, acc in womd.items():
         results[name].update(acc.compute())
-    sample = collate(read_shard(val["shards"][0]["path"], list(INPUT_KEYS)))
+    sample = collate(read_shard(scored["shards"][0]["path"], list(INPUT_KEYS)))
     for name, value in model_flops(spec, {k: v[:2] for k, v in sample.items()}).items():
         results[name]["rel-FLOPs"] = value
     return dict(results)

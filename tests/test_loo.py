@@ -2,6 +2,7 @@
 
 import math
 import shutil
+from dataclasses import replace
 
 import pytest
 import ray
@@ -79,3 +80,12 @@ def test_loo_two_scenes_end_to_end(small_eth_ucy, tmp_path):
     assert "Best-of-8" in text and "| AVG |" in text and "| zara1 |" in text
     for scene in ("eth", "zara1"):
         assert (tmp_path / "out" / scene / "results" / "results.md").is_file()
+
+    # the test split, read once: only evaluation reruns, on other examples, other files
+    try:
+        test = loo(replace(cfg, eval=replace(cfg.eval, split="test")))
+    finally:
+        ray.shutdown()
+    assert test["per_scene"]["eth"]["teacher"] != done["per_scene"]["eth"]["teacher"]
+    assert (tmp_path / "out" / "results" / "loo-test.md").is_file()
+    assert (tmp_path / "out" / "eth" / "results-test" / "results.md").is_file()
