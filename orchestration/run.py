@@ -85,10 +85,11 @@ def _publish(
     for name, metrics in results.items():
         if name in trained:
             tracker.ref(trained[name].run_id).log_metrics(_clean(metrics, split))
+    sizes = {group_of(r.name): len(r.members) for r in readings(cfg)}
     for group, metrics in report.summarise(results).items():
-        if not group.startswith("ensemble"):
+        if group not in sizes:
             continue
-        size = len(next(r.members for r in readings(cfg) if group_of(r.name) == group))
+        size = sizes[group]
         ref = tracker.child(group, "ensemble", K=size, replicas=max(v[2] for v in metrics.values()))
         ref.log_metrics(_clean({k: v[0] for k, v in metrics.items()}, split))
         ref.log_metrics(_clean({f"sd/{k}": v[1] for k, v in metrics.items()}, split))
@@ -126,11 +127,12 @@ def _evaluate(
     cfg: Config, manifest: dict[str, Any], teachers: list[Trained], models: list[Trained]
 ) -> Results:
     """Scores everything on `eval.split`, or reads the cached scores of the same models."""
+    plan = readings(cfg)
     key = fingerprint(
         {
             "teachers": [t.key for t in teachers],
             "models": {m.name: m.key for m in models},
-            "readings": [asdict(r) for r in readings(cfg)],
+            "readings": [asdict(r) for r in plan],
             "eval": {k: v for k, v in asdict(cfg.eval).items() if k != "figures"},
             "ensemble": asdict(cfg.ensemble),
         }
@@ -138,7 +140,7 @@ def _evaluate(
     cached = f"{cfg.output.rstrip('/')}/eval/{key}.json"
     results = read_json(cached)
     if results is None:
-        results = evaluate(cfg, manifest, teachers, models, readings(cfg))
+        results = evaluate(cfg, manifest, teachers, models, plan)
         write_json(results, cached)
     return results
 
