@@ -8,10 +8,24 @@ Each input modality becomes a set of d_model tokens with a validity mask:
     traffic lights   [B, G * H]   one token per light and step
 
 plus one learned, always-valid null token, so an example where nothing was observed still has a
-key to attend to (an all-masked softmax would be NaN). The token sets are concatenated (early
+key to attend to (an all-masked softmax would be NaN). Positions and velocities enter divided by
+the dataset's scales (`scenes.stats.DataStats`, from the train split), so a 100 m junction and a
+5 m sidewalk both reach the first layer as O(1) numbers. The token sets are concatenated (early
 fusion); learned latents cross-attend to them and then self-attend (the latent-query encoder);
 N learned mode queries self-attend and cross-attend to the latents (the decoder); heads give each
 mode a logit and per-step means and log-stds.
+
+The means are a residual on a kinematic prior: mode n starts from the n-th trajectory of the
+dataset's velocity fan (`DataStats.fan`: a speed scale and a turn applied to the current
+velocity, ranked on the train futures) and adds the head's output times the dataset's typical
+residual at that step (`DataStats.residual`); the log-stds are offset by the log of the same
+scale. At initialisation the modes are then already a spread of physically plausible futures
+(the physics baseline `VelocityFan`, which the model must learn to beat), not N points at the
+origin, and the network learns how each departs from physics in units where that departure is
+O(1) at every horizon (measured in benchmarks/bench_learning.py: the old raw-metre,
+absolute-output model needed several times the steps). Everything stays inside the module (the
+stats are buffers), so the output is in metres in the agent frame, as every ensemble,
+aggregation and loss expects.
 
 A modality whose size is 0 in `SceneSizes` (ETH/UCY has no map and no lights; A may be 0) gets no
 module at all, so every parameter gets a gradient and DDP's unused-parameter check stays quiet.
@@ -31,6 +45,7 @@ from torch import nn
 from models.mixture import TrajectoryMixture
 from models.presets import WayformerConfig
 from scenes.schema import AgentType, LightState, MapType, SceneSizes, columns
+from scenes.stats import DataStats, fan_means, fan_of
 
 # The batch columns the model reads; futures (`fut_*`, `agents_fut_*`) are never among them.
 INPUT_KEYS = (
@@ -118,8 +133,8 @@ class _Block(nn.Module):
 def _motion_features(
     xy: torch.Tensor, vel: torch.Tensor, heading: torch.Tensor, size: torch.Tensor
 ) -> torch.Tensor:
-    """Per-step agent features `[..., H, 8]` from `xy, vel [..., H, 2]`, `heading [..., H]`,
-    `size [..., 2]`."""
+    """Per-step agent features `[..., H, 8]` from `xy, vel [..., H, 2]` (already scaled),
+    `heading [..., H]`, `size [..., 2]`."""
     size = size.unsqueeze(-2).expand(*xy.shape)
     return torch.cat([xy, vel, heading.cos()[..., None], heading.sin()[..., None], size], -1)
 
@@ -131,12 +146,24 @@ class Wayformer(nn.Module):
         config: Model sizes (a preset from `models.presets`).
         sizes: The dataset's example sizes: H and T fix the time embedding and the output
             horizon; A, P (with L) and G decide which modalities exist.
+        stats: The dataset's normalisation and prior (`scenes.stats.compute` on the train
+            split); `residual` must have one value per future step and `fan` at least N pairs.
     """
 
-    def __init__(self, config: WayformerConfig, sizes: SceneSizes) -> None:
+    def __init__(self, config: WayformerConfig, sizes: SceneSizes, stats: DataStats) -> None:
         super().__init__()
+        if len(stats.residual) != sizes.future:
+            raise ValueError(
+                f"stats: {len(stats.residual)} residual scales for {sizes.future} future steps"
+            )
         self.config = config
         self.sizes = sizes
+        self.stats = stats
+        fan = torch.tensor(fan_of(stats, config.num_modes))  # [N, 2]
+        # Buffers, so they move with .to(device) and travel into exported graphs.
+        self.register_buffer("residual_scale", torch.tensor(stats.residual), persistent=False)
+        self.register_buffer("fan_speed", fan[:, 0].contiguous(), persistent=False)
+        self.register_buffer("fan_turn", fan[:, 1].contiguous(), persistent=False)
         d = config.d_model
         self.time_embedding = _embedding(sizes.history, d)
         self.agent_type_embedding = nn.Embedding(len(AgentType), d)
@@ -167,7 +194,7 @@ class Wayformer(nn.Module):
 
     def extra_repr(self) -> str:
         # Shown in repr(model), which the ensemble compares to decide what it may stack.
-        return f"config={self.config}, sizes={self.sizes}"
+        return f"config={self.config}, sizes={self.sizes}, stats={self.stats}"
 
     def forward(self, batch: Mapping[str, torch.Tensor]) -> TrajectoryMixture:
         """Predicts a mixture over the target's future.
@@ -191,10 +218,13 @@ class Wayformer(nn.Module):
         modes = self.out_norm(modes)
         out = self.traj_head(modes).view(b, self.config.num_modes, self.sizes.future, 2, 2)
         bound = self.config.log_std_bound
+        scale = self.residual_scale[:, None]  # [T, 1]
+        now = batch["hist_xy"][:, -1], batch["hist_vel"][:, -1]
+        prior = fan_means(*now, self.fan_speed, self.fan_turn, self.stats.dt, self.sizes.future)
         return TrajectoryMixture(
             logits=self.logit_head(modes).squeeze(-1),
-            mean=out[..., 0],
-            log_std=bound * torch.tanh(out[..., 1] / bound),
+            mean=prior + scale * out[..., 0],
+            log_std=bound * torch.tanh(out[..., 1] / bound) + scale.log(),
         )
 
     def _check(self, batch: Mapping[str, torch.Tensor]) -> None:
@@ -211,10 +241,14 @@ class Wayformer(nn.Module):
     def _tokens(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """All scene tokens `[B, S, D]` and their validity `[B, S]`, null token first."""
         b = batch["hist_xy"].shape[0]
+        pos, vel = 1.0 / self.stats.position, 1.0 / self.stats.velocity
         time = self.time_embedding  # [H, D]
         target = self.target_proj(
             _motion_features(
-                batch["hist_xy"], batch["hist_vel"], batch["hist_heading"], batch["agent_size"]
+                batch["hist_xy"] * pos,
+                batch["hist_vel"] * vel,
+                batch["hist_heading"],
+                batch["agent_size"],
             )
         )
         target = target + self.agent_type_embedding(batch["agent_type"])[:, None] + time
@@ -224,8 +258,8 @@ class Wayformer(nn.Module):
         if self.agents_proj is not None:
             agents = self.agents_proj(
                 _motion_features(
-                    batch["agents_xy"],
-                    batch["agents_vel"],
+                    batch["agents_xy"] * pos,
+                    batch["agents_vel"] * vel,
                     batch["agents_heading"],
                     batch["agents_size"],
                 )
@@ -235,11 +269,12 @@ class Wayformer(nn.Module):
             masks.append(batch["agents_valid"].flatten(1))
 
         if self.map_point_proj is not None:
-            tokens.append(self._map_tokens(batch["map_xy"], batch["map_valid"], batch["map_type"]))
+            map_xy = batch["map_xy"] * pos
+            tokens.append(self._map_tokens(map_xy, batch["map_valid"], batch["map_type"]))
             masks.append(batch["map_valid"].any(-1))
 
         if self.light_proj is not None:
-            lights = self.light_proj(batch["lights_xy"])[:, :, None]  # [B, G, 1, D]
+            lights = self.light_proj(batch["lights_xy"] * pos)[:, :, None]  # [B, G, 1, D]
             lights = lights + self.light_state_embedding(batch["lights_state"]) + time
             tokens.append(lights.flatten(1, 2))
             masks.append(batch["lights_valid"].flatten(1))
@@ -253,10 +288,13 @@ class Wayformer(nn.Module):
         PointNet-style: a shared layer per point, a max over the polyline's valid points, then
         a layer on the pooled feature (a second per-point layer would cost L times as much).
         The per-point features are >= 0 after the ReLU, so zeroing invalid points leaves the
-        max over the valid ones (and 0 for a polyline without any).
+        max over the valid ones (and 0 for a polyline without any). `max` rather than `amax`:
+        the same values, but its backward scatters to one index per maximum instead of
+        comparing the whole `[B, P, L, D]` tensor against it (twice as fast on CPU); the two
+        differ only where two points tie exactly, where either is a valid subgradient.
         """
         step = torch.cat([xy[:, :, 1:] - xy[:, :, :-1], torch.zeros_like(xy[:, :, :1])], 2)
         step_valid = valid & torch.cat([valid[:, :, 1:], torch.zeros_like(valid[:, :, :1])], 2)
         points = torch.relu(self.map_point_proj(torch.cat([xy, step * step_valid[..., None]], -1)))
-        pooled = (points * valid[..., None]).amax(2)
+        pooled = (points * valid[..., None]).max(2).values
         return self.map_poly_proj(pooled) + self.map_type_embedding(map_type)

@@ -18,6 +18,7 @@ import torch
 from models.mixture import TrajectoryMixture
 from scenes.schema import AgentType, LightState, MapType, SceneSizes, empty
 from scenes.shards import collate
+from scenes.stats import DataStats, fan_grid
 
 R = TypeVar("R")
 
@@ -31,6 +32,13 @@ SIZES = {
     "alone": SceneSizes(history=5, future=6, max_agents=0, max_polylines=0,
                         points_per_polyline=4, max_lights=0),
 }  # fmt: skip
+
+
+def stats(sizes: SceneSizes) -> DataStats:
+    """Plausible normalisation for `random_batch` data (10 Hz, scenes of tens of metres); the
+    fan in grid order (constant velocity is not first)."""
+    grid = tuple(fan_grid())
+    return DataStats(dt=0.1, position=20.0, velocity=5.0, residual=(1.0,) * sizes.future, fan=grid)
 
 
 def random_batch(sizes: SceneSizes, n: int, seed: int = 0) -> dict[str, torch.Tensor]:

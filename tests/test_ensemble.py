@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 import torch
-from helpers_models import SIZES, random_batch
+from helpers_models import SIZES, random_batch, stats
 
 from models.ensemble import Ensemble
 from models.mixture import TrajectoryMixture
@@ -18,7 +18,7 @@ SIZE = SIZES["full"]
 
 def _members(presets: list[str], seed: int = 0) -> list[Wayformer]:
     torch.manual_seed(seed)
-    return [Wayformer(get_preset(p), SIZE).eval() for p in presets]
+    return [Wayformer(get_preset(p), SIZE, stats(SIZE)).eval() for p in presets]
 
 
 def _assert_close(a: TrajectoryMixture, b: TrajectoryMixture, atol: float = 1e-5) -> None:
@@ -64,7 +64,10 @@ def test_output_is_tempered_weighted_and_member_major() -> None:
 def test_members_with_equal_shapes_but_other_hyperparameters_are_not_stacked() -> None:
     # Same parameter shapes, different head split: stacking them would run both with one split.
     cfg = get_preset("tiny")
-    members = [Wayformer(cfg, SIZE), Wayformer(dataclasses.replace(cfg, num_heads=4), SIZE)]
+    members = [
+        Wayformer(cfg, SIZE, stats(SIZE)),
+        Wayformer(dataclasses.replace(cfg, num_heads=4), SIZE, stats(SIZE)),
+    ]
     ens = Ensemble([m.eval() for m in members], stack=True)
     assert ens.groups == [[0], [1]]
     batch = random_batch(SIZE, 2)

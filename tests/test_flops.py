@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers_models import SIZES, random_batch
+from helpers_models import SIZES, random_batch, stats
 from torch import nn
 
 from models.ensemble import Ensemble
@@ -31,7 +31,7 @@ def test_counts_two_flops_per_multiply_add() -> None:
 
 
 def test_per_example_count_does_not_depend_on_batch_size() -> None:
-    model = Wayformer(get_preset("tiny"), SIZE)
+    model = Wayformer(get_preset("tiny"), SIZE, stats(SIZE))
     assert forward_flops(model, random_batch(SIZE, 1)) == forward_flops(
         model, random_batch(SIZE, 4)
     )
@@ -39,15 +39,17 @@ def test_per_example_count_does_not_depend_on_batch_size() -> None:
 
 def test_more_scene_tokens_cost_more() -> None:
     bigger = SIZE.__class__(**{**SIZE.__dict__, "max_agents": 2 * SIZE.max_agents})
-    small = forward_flops(Wayformer(get_preset("tiny"), SIZE), random_batch(SIZE, 1))
-    large = forward_flops(Wayformer(get_preset("tiny"), bigger), random_batch(bigger, 1))
+    small = forward_flops(Wayformer(get_preset("tiny"), SIZE, stats(SIZE)), random_batch(SIZE, 1))
+    large = forward_flops(
+        Wayformer(get_preset("tiny"), bigger, stats(bigger)), random_batch(bigger, 1)
+    )
     assert large > small
 
 
 @pytest.mark.parametrize("stack", [True, False])
 def test_an_ensemble_of_k_costs_k_members(stack: bool) -> None:
     batch = random_batch(SIZE, 2)
-    members = [Wayformer(get_preset("tiny"), SIZE).eval() for _ in range(3)]
+    members = [Wayformer(get_preset("tiny"), SIZE, stats(SIZE)).eval() for _ in range(3)]
     one = forward_flops(members[0], batch)
     assert forward_flops(Ensemble(members, stack=stack), batch) == 3 * one
     assert relative_flops(Ensemble(members, stack=stack), members[0], batch) == 3.0
@@ -56,6 +58,9 @@ def test_an_ensemble_of_k_costs_k_members(stack: bool) -> None:
 @pytest.mark.slow
 def test_presets_are_ordered_by_cost() -> None:
     batch = random_batch(SIZE, 1)
-    flops = {name: forward_flops(Wayformer(cfg, SIZE), batch) for name, cfg in PRESETS.items()}
+    flops = {
+        name: forward_flops(Wayformer(cfg, SIZE, stats(SIZE)), batch)
+        for name, cfg in PRESETS.items()
+    }
     assert flops["tiny"] < flops["student"] < flops["cpu_teacher"] < flops["paper_teacher"]
     assert flops["paper_student"] < flops["paper_teacher"]

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
-from helpers_models import SIZES, random_batch
+from helpers_models import SIZES, random_batch, stats
 
 from models.presets import PRESETS, WayformerConfig, get_preset
 from models.wayformer import INPUT_KEYS, Wayformer
@@ -16,7 +17,7 @@ LARGE = {"paper_teacher", "paper_student"}  # forward on one example only, to st
 
 def _model(preset: str = "tiny", sizes: str = "full", seed: int = 0) -> Wayformer:
     torch.manual_seed(seed)
-    return Wayformer(get_preset(preset), SIZES[sizes]).eval()
+    return Wayformer(get_preset(preset), SIZES[sizes], stats(SIZES[sizes])).eval()
 
 
 def _predict(model: Wayformer, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -167,3 +168,69 @@ def test_get_preset_returns_a_copy() -> None:
     assert PRESETS["tiny"].num_modes != 99
     with pytest.raises(KeyError, match="nope"):
         get_preset("nope")
+
+
+def _zero_head(model: Wayformer) -> Wayformer:
+    """The trajectory head's last layer zeroed: the model outputs its prior alone."""
+    last = model.traj_head[-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)
+    return model
+
+
+def test_means_are_a_residual_on_the_fan_in_units_of_the_residual_scale() -> None:
+    s = SIZES["full"]
+    fan = ((1.0, 0.0), (0.5, 0.0), (1.0, math.pi / 2), (0.0, 0.0), (1.5, -0.3), (1.0, 0.3))
+    sc = dataclasses.replace(
+        stats(s), residual=tuple(0.5 + 0.1 * i for i in range(s.future)), fan=(*fan, (2.0, 0.0))
+    )
+    torch.manual_seed(0)
+    model = _zero_head(Wayformer(get_preset("tiny"), s, sc)).eval()  # 6 modes: fan[:6]
+    batch = random_batch(s, 3)
+    out = model(batch)
+    now, vel = batch["hist_xy"][:, -1], batch["hist_vel"][:, -1]
+    t = sc.dt * torch.arange(1, s.future + 1)[:, None]
+    cv = now[:, None] + vel[:, None] * t  # [B, T, 2]
+    assert torch.allclose(out.mean[:, 0], cv, atol=1e-5)
+    assert torch.allclose(out.mean[:, 1], now[:, None] + 0.5 * vel[:, None] * t, atol=1e-5)
+    assert torch.allclose(out.mean[:, 3], now[:, None].expand_as(cv))  # stop
+    # The quarter turn, integrated by hand for example 0: heading rotates by pi/2 * k / T.
+    pos, hand = now[0].clone(), []
+    for k in range(1, s.future + 1):
+        a = math.pi / 2 * k / s.future
+        rot = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        pos = pos + sc.dt * rot @ vel[0]
+        hand.append(pos.clone())
+    assert torch.allclose(out.mean[0, 2], torch.stack(hand), atol=1e-4)
+    expected = torch.tensor(sc.residual).log()[None, None, :, None].expand_as(out.log_std)
+    assert torch.allclose(out.log_std, expected, atol=1e-6)
+
+
+def test_normalisation_makes_the_model_equivariant_to_the_unit_of_length() -> None:
+    # The same scene in metres and in decimetres, with stats in the same units: the network
+    # sees identical inputs, so its output is the same trajectory in the other unit.
+    s = SIZES["full"]
+    sc = stats(s)
+    model = _model()
+    batch = random_batch(s, 3, seed=7)
+    c = 10.0
+    scaled = dict(batch)
+    for key in ("hist_xy", "hist_vel", "agents_xy", "agents_vel", "map_xy", "lights_xy"):
+        scaled[key] = batch[key] * c
+    big = Wayformer(model.config, s, dataclasses.replace(
+        sc, position=sc.position * c, velocity=sc.velocity * c,
+        residual=tuple(r * c for r in sc.residual),
+    ))  # fmt: skip
+    big.load_state_dict(model.state_dict())
+    small_out, big_out = model(batch), big.eval()(scaled)
+    assert torch.allclose(big_out.mean, c * small_out.mean, rtol=1e-4, atol=1e-3)
+    assert torch.allclose(big_out.log_std, small_out.log_std + math.log(c), atol=1e-4)
+    assert torch.allclose(big_out.logits, small_out.logits, atol=1e-5)
+
+
+def test_stats_must_cover_every_future_step_and_mode() -> None:
+    s = SIZES["full"]
+    with pytest.raises(ValueError, match="residual"):
+        Wayformer(get_preset("tiny"), s, dataclasses.replace(stats(s), residual=(1.0,)))
+    with pytest.raises(ValueError, match="fan has 2 modes"):
+        Wayformer(get_preset("tiny"), s, dataclasses.replace(stats(s), fan=((1.0, 0.0),) * 2))
