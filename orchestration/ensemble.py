@@ -35,8 +35,11 @@ _NOT_RESULT = ("actors", "cpus_per_actor", "gpus_per_actor", "batch_size")
 def reduce_modes(
     mixture: TrajectoryMixture, num_modes: int, method: str, threshold: float, iterations: int
 ) -> TrajectoryMixture:
-    """N modes -> `num_modes` by `method`: aggregate (the paper's NMS), endpoint_nms, or top."""
-    if mixture.num_modes == num_modes:
+    """N modes -> `num_modes` by `method`: aggregate (the paper's NMS), endpoint_nms, or top.
+
+    A mixture with at most `num_modes` modes (constant velocity's one) comes back as it is.
+    """
+    if mixture.num_modes <= num_modes:
         return mixture
     if method == "aggregate":
         return aggregate(mixture, num_modes, threshold=threshold, iterations=iterations)

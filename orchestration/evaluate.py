@@ -116,7 +116,8 @@ class EvalActor:
                 "NLL": torch.where(has_future, -scored.log_prob(gt, valid), nan),
                 "NLL-all-modes": torch.where(has_future, -full.log_prob(gt, valid), nan),
             }
-            if s.best_of and full.num_modes >= s.best_of and reduce:
+            # A model with fewer modes than best_of (constant velocity) is scored on all of them.
+            if s.best_of and reduce:
                 best = reduce(s.best_of)
                 columns[f"minADE-best{s.best_of}"] = min_ade(best.mean, gt, valid)
                 columns[f"minFDE-best{s.best_of}"] = min_fde(best.mean, gt, valid)

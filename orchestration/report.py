@@ -4,7 +4,9 @@ Columns follow the paper's table: 6-mode minADE / minFDE (every future step), be
 `eval.best_of=N`, the WOMD miss rate, overlap, mAP and soft-mAP (where the data is 10 Hz),
 brier-minFDE and the AV2 2 m miss rate, the NLL of the ground truth under the scored mixture and
 under the model's full mixture, and rel-FLOPs against one teacher. Rows are groups of replicas
-(`study.group_of`): mean ± sd over seeds or teacher subsets.
+(`study.group_of`): mean ± sd over seeds or teacher subsets. The physics baselines
+(`orchestration.physics`) head every table and are drawn as lines on every plot: the floor each
+learned number is read against.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ matplotlib.use("Agg")  # files only: no display on servers or in CI
 import matplotlib.pyplot as plt
 import numpy as np
 
+from orchestration.physics import GROUPS as PHYSICS
 from orchestration.study import group_of
 
 # (column title, result key, lower is better)
@@ -66,8 +69,16 @@ SECTIONS = (
 )
 
 
+def is_physics(group: str) -> bool:
+    """A physics baseline's group (`cv-fan-20` too)."""
+    return group.startswith(PHYSICS)
+
+
 def _rank(group: str) -> tuple[int, int, str, float, str]:
-    """Teacher, ensembles by K, baseline, students by K; then each ablation by its value."""
+    """Physics, teacher, ensembles by K, baseline, students by K; then each ablation by its
+    value."""
+    if is_physics(group):
+        return -1, 0, "", 0.0, group
     kind, _, rest = group.partition("-")
     order = {"teacher": 0, "ensemble": 1, "baseline": 2, "student": 3}[kind]
     sweep, _, value = rest.partition("=")
@@ -131,7 +142,8 @@ def tables(results: Results) -> str:
     for title, belongs in SECTIONS:
         part = {g: m for g, m in summary.items() if belongs(g)}
         if part:
-            parts.append(markdown(part, title))
+            floor = {g: m for g, m in summary.items() if is_physics(g)}
+            parts.append(markdown({**floor, **part}, title))
     return "\n\n".join(parts)
 
 
@@ -162,6 +174,11 @@ def _errorbar(ax, xs, summary, groups, key, **style) -> None:
             capsize=3,
             **style,
         )
+
+
+def _floor(summary: Summary) -> list[str]:
+    """The physics rows drawn as horizontal lines: constant velocity and the fans."""
+    return [g for g in summary if is_physics(g) and not g.startswith("anchors")]
 
 
 def plot(results: Results, path: Path, num_teachers: int) -> None:
@@ -206,6 +223,9 @@ def plot(results: Results, path: Path, num_teachers: int) -> None:
                     color=GREY,
                     label="baseline",
                 )
+            for g, style in zip(_floor(summary), (":", "--", "-."), strict=False):
+                if key in summary[g]:
+                    ax.axhline(summary[g][key][0], color=GREY, ls=style, lw=1, label=g)
             singles = [
                 results[n][key] for n in results if group_of(n) == "teacher" and key in results[n]
             ]

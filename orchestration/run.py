@@ -33,6 +33,7 @@ from orchestration import qualitative, report
 from orchestration.cli import main
 from orchestration.config import Config, fingerprint, to_dict
 from orchestration.evaluate import check_split, evaluate
+from orchestration.physics import fit_physics
 from orchestration.prepare import prepare, summary
 from orchestration.report import Results
 from orchestration.student import build_all, train_students
@@ -163,6 +164,7 @@ def run(cfg: Config) -> dict[str, Any]:
         {"K": str(cfg.K), "pipeline": pipeline},
     )
     try:
+        physics = fit_physics(cfg, manifest, tracker)
         with _stage("2/5 teachers"):
             teachers, baselines = train_teachers(cfg, manifest, tracker)
         plans = students(cfg)
@@ -171,8 +173,9 @@ def run(cfg: Config) -> dict[str, Any]:
         with _stage("4/5 students"):
             pupils = train_students(cfg, manifest, plans, targets, tracker)
         with _stage("5/5 evaluate"):
-            results = _evaluate(cfg, manifest, teachers, [*baselines, *pupils])
-            trained = {t.name: t for t in (*teachers, *baselines, *pupils)}
+            models = [*physics, *baselines, *pupils]
+            results = _evaluate(cfg, manifest, teachers, models)
+            trained = {t.name: t for t in (*teachers, *models)}
             with tempfile.TemporaryDirectory() as tmp:
                 folder = Path(tmp)
                 main_student = f"student-K={max(cfg.from_sizes())}#0"

@@ -26,6 +26,7 @@ import ray
 import ray.train
 from ray.train.torch import TorchTrainer
 
+from orchestration import checkpoints
 from orchestration.config import TrainConfig
 from orchestration.tracking import Tracker
 from orchestration.training import TrainJob, train_loop
@@ -76,6 +77,7 @@ def _fit(launch: Launch, train: TrainConfig, output: str, tracker: Tracker) -> T
     record_path = f"{output}/models/{launch.key}.json"
     record = read_json(record_path)
     if record is not None:
+        checkpoints.spec(record["checkpoint"])  # one line if it predates today's models
         ref = tracker.child(launch.name, launch.stage, reused="true", key=launch.key, **launch.tags)
         ref.log_metrics(record["metrics"])
         tracker.client.log_param(ref.run_id, "checkpoint", record["checkpoint"])
