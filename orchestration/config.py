@@ -96,6 +96,7 @@ class TrainConfig:
     epochs: int = 3
     batch_size: int = 64
     lr: float = 1e-3  # the paper's 2e-4 is for 1M steps at batch 256; tiny runs need more
+    warmup_steps: int = 100  # linear warm-up, then linear decay to 0
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     val_examples: int = 512  # val examples scored after each epoch (rank 0)
@@ -395,6 +396,7 @@ def _check_pipeline(cfg: Config) -> None:
     for key in ("epochs", "batch_size", "val_examples", "num_workers", "torch_threads"):
         _check(getattr(t, key) >= 1, f"train.{key}", f"must be >= 1, got {getattr(t, key)}")
     _check(t.lr > 0, "train.lr", f"must be > 0, got {t.lr}")
+    _check(t.warmup_steps >= 0, "train.warmup_steps", f"must be >= 0, got {t.warmup_steps}")
     _check(t.weight_decay >= 0, "train.weight_decay", f"must be >= 0, got {t.weight_decay}")
     _check(t.grad_clip > 0, "train.grad_clip", f"must be > 0, got {t.grad_clip}")
     _check(t.cpus_per_worker > 0, "train.cpus_per_worker", f"must be > 0, got {t.cpus_per_worker}")

@@ -21,8 +21,8 @@ from tqdm import tqdm
 from orchestration import prepare_ray
 from orchestration.cli import main
 from orchestration.config import Config, fingerprint
-from scenes import synthetic
-from scenes.shards import ShardWriter, filesystem, read_json, write_json
+from scenes import stats, synthetic
+from scenes.shards import ShardWriter, filesystem, iter_batches, read_json, write_json
 
 # Scenes generated per call: large enough to amortise numpy overheads, small enough for memory.
 _CHUNK_SCENES = 64
@@ -75,6 +75,9 @@ def prepare(cfg: Config, out: str) -> dict[str, Any]:
     key = fingerprint(cfg.data) if source is None else f"{fingerprint(cfg.data)}-{source.digest}"
     manifest = read_json(f"{out}/manifest.json")
     if manifest is not None and manifest.get("fingerprint") == key:
+        if "stats" not in manifest:  # prepared before models were normalised
+            manifest["stats"] = _stats(manifest["splits"], cfg.data.dt)
+            write_json(manifest, f"{out}/manifest.json")
         return {**manifest, "reused": True}
     fs, p = filesystem(out)
     splits = ("train", "val") if source is None else tuple(source.units)
@@ -99,10 +102,20 @@ def prepare(cfg: Config, out: str) -> dict[str, Any]:
         "data": asdict(cfg.data),
         "splits": written,
         "seconds": round(time.perf_counter() - t0, 3),
+        "stats": _stats(written, cfg.data.dt),
         **extra,
     }
     write_json(manifest, f"{out}/manifest.json")
     return {**manifest, "reused": False}
+
+
+def _stats(splits: dict[str, Any], dt: float) -> dict[str, Any] | None:
+    """The normalisation and prior of the train split (`scenes.stats`), None without one."""
+    train = splits.get("train", {})
+    if not train.get("examples"):
+        return None
+    paths = [s["path"] for s in train["shards"]]
+    return asdict(stats.compute(iter_batches(paths, 1024, list(stats.COLUMNS)), dt))
 
 
 # Skipped scenarios named in the summary; the manifest lists them all.

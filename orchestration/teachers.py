@@ -9,10 +9,11 @@ from dataclasses import asdict
 from typing import Any
 
 from models.presets import WayformerConfig
-from orchestration.config import Config, fingerprint
+from orchestration.config import Config, ConfigError, fingerprint
 from orchestration.tracking import Tracker
 from orchestration.trainers import Launch, Trained, failure_marker, fit_all
 from orchestration.training import TrainJob
+from scenes.stats import DataStats
 
 # Settings that change where or how fast a run goes, not what it learns.
 _NOT_LEARNING = (
@@ -46,6 +47,17 @@ def train_key(
     )
 
 
+def data_stats(manifest: dict[str, Any]) -> DataStats:
+    """The prepared data's normalisation and prior (from its train split).
+
+    Raises:
+        ConfigError: the data has no train split to learn from (naming `data.root`).
+    """
+    if not manifest.get("stats"):
+        raise ConfigError(f"data.root: no train examples in the {manifest['dataset']} data")
+    return DataStats.from_dict(manifest["stats"])
+
+
 def gt_job(cfg: Config, manifest: dict[str, Any], model: WayformerConfig, seed: int) -> TrainJob:
     """A ground-truth training job on the prepared example shards."""
     t = cfg.train
@@ -53,10 +65,12 @@ def gt_job(cfg: Config, manifest: dict[str, Any], model: WayformerConfig, seed: 
         kind="gt",
         model=model,
         sizes=cfg.data.sizes(),
+        stats=data_stats(manifest),
         seed=seed,
         epochs=t.epochs,
         batch_size=t.batch_size,
         lr=t.lr,
+        warmup_steps=t.warmup_steps,
         weight_decay=t.weight_decay,
         grad_clip=t.grad_clip,
         torch_threads=t.torch_threads,

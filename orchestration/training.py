@@ -2,9 +2,10 @@
 
 One loop, two losses: `gt` (the Wayformer ground-truth loss: teachers and the baseline, reading
 example shards straight from storage) and `distill` (the student: L_DistillNLL + w_gt L_gt,
-reading distillation shards through Ray Data's `get_dataset_shard`). AdamW with a linear decay to
-0, as in the paper. Each epoch ends with a checkpoint and a report; a restarted worker resumes
-from the last checkpoint.
+reading distillation shards through Ray Data's `get_dataset_shard`). AdamW with a linear warm-up
+and then a linear decay to 0 (the paper decays linearly; the warm-up keeps the first steps of a
+short CPU run from wrecking the initialisation). Each epoch ends with a checkpoint and a report; a
+restarted worker resumes from the last checkpoint.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import math
 import os
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from orchestration import checkpoints
 from orchestration.tracking import RunRef
 from scenes.schema import SceneSizes
 from scenes.shards import collate, iter_batches
+from scenes.stats import DataStats
 
 TARGET_KEYS = ("fut_xy", "fut_valid")
 TEACHER_KEYS = ("teacher_logits", "teacher_mean", "teacher_log_std")
@@ -48,8 +50,10 @@ class TrainJob:
         kind: "gt" or "distill".
         model: The architecture.
         sizes: The dataset's example sizes.
+        stats: The dataset's normalisation and prior (train split), saved with the model.
         seed: Initialisation and shuffling seed.
-        epochs, batch_size, lr, weight_decay, grad_clip, torch_threads: from `TrainConfig`.
+        epochs, batch_size, lr, warmup_steps, weight_decay, grad_clip, torch_threads: from
+            `TrainConfig`.
         train_paths: Example shards (gt); distill reads the "train" Ray Dataset instead.
         train_rows: Rows in the training set (for the schedule's length).
         val_paths: Example shards scored after each epoch.
@@ -64,10 +68,12 @@ class TrainJob:
     kind: str
     model: WayformerConfig
     sizes: SceneSizes
+    stats: DataStats
     seed: int
     epochs: int
     batch_size: int
     lr: float
+    warmup_steps: int
     weight_decay: float
     grad_clip: float
     torch_threads: int
@@ -110,19 +116,26 @@ def _loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], job: TrainJob)
 
 
 @torch.no_grad()
-def _validate(model: torch.nn.Module, job: TrainJob, device: torch.device) -> dict[str, float]:
-    """GT loss and minADE/minFDE (over `eval_modes` aggregated modes) on the first val rows."""
+def validate(
+    model: torch.nn.Module,
+    batches: Iterable[dict[str, torch.Tensor]],
+    eval_modes: int,
+    max_examples: int,
+    device: torch.device | str = "cpu",
+) -> dict[str, float]:
+    """GT loss and minADE/minFDE (over `eval_modes` aggregated modes) on the first
+    `max_examples` rows of `batches`."""
     model.eval()
     losses, ades, fdes, seen = [], [], [], 0
-    for batch in iter_batches(job.val_paths, job.batch_size, [*INPUT_KEYS, *TARGET_KEYS]):
+    for batch in batches:
         batch = {k: v.to(device) for k, v in batch.items()}
         pred = model(batch)
         losses.append(groundtruth_loss(pred, batch["fut_xy"], batch["fut_valid"]).item())
-        top = aggregate(pred, job.eval_modes) if pred.num_modes > job.eval_modes else pred
+        top = aggregate(pred, eval_modes) if pred.num_modes > eval_modes else pred
         ades.append(min_ade(top.mean, batch["fut_xy"], batch["fut_valid"]).cpu())
         fdes.append(min_fde(top.mean, batch["fut_xy"], batch["fut_valid"]).cpu())  # NaN: no last
         seen += len(ades[-1])
-        if seen >= job.val_examples:
+        if seen >= max_examples:
             break
     model.train()
     return {
@@ -132,19 +145,46 @@ def _validate(model: torch.nn.Module, job: TrainJob, device: torch.device) -> di
     }
 
 
+def optimizer(
+    model: torch.nn.Module, lr: float, weight_decay: float, warmup_steps: int, total_steps: int
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
+    """AdamW with a linear warm-up over `warmup_steps`, then a linear decay to 0 at
+    `total_steps` (the warm-up is cut to a third of a run shorter than three warm-ups)."""
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    warm = max(1, min(warmup_steps, total_steps // 3))
+
+    def factor(step: int) -> float:
+        return min(1.0, (step + 1) / warm) * max(0.0, 1.0 - step / total_steps)
+
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+def step(
+    model: torch.nn.Module,
+    loss: torch.Tensor,
+    opt: torch.optim.Optimizer,
+    schedule: torch.optim.lr_scheduler.LRScheduler,
+    grad_clip: float,
+) -> float:
+    """One optimiser step on `loss` (gradients clipped to norm `grad_clip`); its value."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    opt.step()
+    schedule.step()
+    return loss.item()
+
+
 def train_loop(config: dict[str, Any]) -> None:
     """The Ray Train worker function: `config = {"job": TrainJob}`."""
     job: TrainJob = config["job"]
     torch.set_num_threads(job.torch_threads)
     torch.manual_seed(job.seed)
     device = ray.train.torch.get_device()
-    model = ray.train.torch.prepare_model(Wayformer(job.model, job.sizes))
-    opt = torch.optim.AdamW(model.parameters(), lr=job.lr, weight_decay=job.weight_decay)
+    model = ray.train.torch.prepare_model(Wayformer(job.model, job.sizes, job.stats))
     world = ray.train.get_context().get_world_size()
     total_steps = max(1, job.epochs * math.ceil(job.train_rows / (job.batch_size * world)))
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda step: max(0.0, 1.0 - step / total_steps)
-    )
+    opt, schedule = optimizer(model, job.lr, job.weight_decay, job.warmup_steps, total_steps)
     start, seconds = 0, 0.0
     restored = ray.train.get_checkpoint()
     if restored is not None:
@@ -169,13 +209,8 @@ def train_loop(config: dict[str, Any]) -> None:
         total, steps, t0 = 0.0, 0, time.perf_counter()
         for batch in _train_batches(job, epoch):
             batch = {k: v.to(device) for k, v in batch.items()}
-            loss = _loss(model, batch, job)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), job.grad_clip)
-            opt.step()
-            schedule.step()
-            total, steps = total + loss.item(), steps + 1
+            total += step(model, _loss(model, batch, job), opt, schedule, job.grad_clip)
+            steps += 1
         seconds += time.perf_counter() - t0
         # train_seconds: time inside epochs, summed over attempts (the rest is Ray's overhead)
         metrics = {
@@ -187,7 +222,8 @@ def train_loop(config: dict[str, Any]) -> None:
         with tempfile.TemporaryDirectory() as folder:
             checkpoint = None
             if rank == 0:
-                metrics.update(_validate(model, job, device))
+                val = iter_batches(job.val_paths, job.batch_size, [*INPUT_KEYS, *TARGET_KEYS])
+                metrics.update(validate(model, val, job.eval_modes, job.val_examples, device))
                 state = {
                     "optimizer": opt.state_dict(),
                     "schedule": schedule.state_dict(),

@@ -14,12 +14,15 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import ray
+import torch
 
 from orchestration.config import load
+from orchestration.physics import fit_models, train_rows
 from orchestration.plot_scene import plot
 from orchestration.prepare import prepare, summary
 from scenes.schema import DataError, validate
 from scenes.shards import read_shard
+from scenes.stats import DataStats, fan_grid
 
 pytestmark = [pytest.mark.slow, pytest.mark.ray]
 
@@ -44,6 +47,22 @@ def shards_under(out):
     return sorted(p for p in Path(out).rglob("*.parquet"))
 
 
+def check_stats_and_physics(m, cfg):
+    """The train split's stats are plausible and the physics baselines fit and predict."""
+    s = DataStats.from_dict(m["stats"])
+    assert len(s.residual) == cfg.data.future_steps and s.dt == cfg.data.dt
+    assert list(s.residual) == sorted(s.residual) and s.residual[-1] > 0.1
+    assert 2.0 < s.position < 300.0 and 0.2 < s.velocity < 40.0
+    assert sorted(s.fan) == fan_grid()
+    train = train_rows(m)
+    for name, model in fit_models(cfg, s, train).items():
+        out = model(train)
+        assert bool(torch.isfinite(out.mean).all() and torch.isfinite(out.log_std).all()), name
+    cv = fit_models(cfg, s, train)["constant-velocity#0"](train).mean[:, 0]
+    t = cfg.data.dt * torch.arange(1, cfg.data.future_steps + 1)[:, None]
+    assert torch.allclose(cv, train["hist_xy"][:, -1, None] + train["hist_vel"][:, -1, None] * t)
+
+
 def test_av2_flat_folder_with_inference_flag(shared_data, tmp_path):
     cfg = config("data=av2", f"data.root={shared_data / 'av2'}", "data.allow_missing_future=true")
     m = prepare(cfg, str(tmp_path))
@@ -61,6 +80,7 @@ def test_av2_flat_folder_with_inference_flag(shared_data, tmp_path):
     png = tmp_path / "scene.png"  # the plot CLI reads rows across shards
     assert plot(str(tmp_path), [0, 2], str(png)) == 2 and png.stat().st_size > 10_000
     assert prepare(cfg, str(tmp_path))["reused"]  # same inputs and config: a no-op
+    check_stats_and_physics(m, cfg)  # the test scenario has no future: stats from the others
 
 
 def test_skip_counts_the_test_scenario_with_its_reason(shared_data, tmp_path):
@@ -90,6 +110,7 @@ def test_womd_via_uris_and_tf_example_skipped(shared_data, tmp_path):
     assert [s["rows"] for s in m["splits"]["train"]["shards"]] == [2, 1]
     (skip,) = m["skipped"]
     assert "tf.Example" in skip["error"]
+    check_stats_and_physics(m, cfg)
 
 
 def test_eth_ucy_has_three_splits(shared_data, tmp_path):
