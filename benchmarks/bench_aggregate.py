@@ -1,35 +1,48 @@
-"""Aggregation ("NMS") benchmark: batched `aggregate` against a plain per-example reference.
+"""Aggregation ("NMS") benchmark: `aggregate` before and after, and against plain references.
 
 Run from the repository root: `python -m benchmarks.bench_aggregate [--batch 64]`.
 
-Measures, in one run on this machine (torch.set_num_threads(2)):
-- examples/s (wall clock and CPU time) of `aggregate` for 20 x 64 = 1280 modes -> 6 and
-  -> 64 modes at T = 80; of the reference, the same algorithm written the straightforward way
-  (one example at a time, the greedy score recomputed from the full neighbour matrix every
-  step, EM with the explicit [N, M, T, 2] Gaussian); of `endpoint_nms`; the speed-up; and how
-  far the outputs are apart;
-- the matmul GFLOP/s `aggregate` reaches (FlopCounterMode; element-wise work uncounted) against
-  this machine's FLOP bound of about 258 GFLOP/s;
-- the peak resident memory above the inputs while aggregating a batch of 64 examples (Linux
-  VmHWM, reset just before).
+Measures, in one run on this machine (torch.set_num_threads(2)), for 20 x 64 = 1280 modes -> 6
+and -> 64 modes at T = 80:
+- examples/s (wall clock and CPU time) of the old `aggregate` (soft EM, loaded from git at
+  `OLD_COMMIT`, the last commit before k-means) and of today's: k-means (the default, numba on
+  CPU; also `variance="total"` and the torch backend), soft EM, no refinement; `endpoint_nms`;
+  the per-example references of `benchmarks.aggregate_reference`; and the ratios to the old;
+- how far each result is from its reference: k-means from `reference_kmeans` (max abs gap of
+  the means, log stds and probabilities, modes matched by their means), soft EM from the old
+  code (the same gaps) and from `reference_em` (ADE of each live reference mode to the nearest
+  of ours: EM is sensitive to rounding where components compete);
+- numba's one-off cost: the first call in a fresh process with an empty cache (compiles) and
+  with the cache it left;
+- the peak resident memory above the inputs while aggregating a batch of 64 examples -> 64
+  modes (Linux VmHWM, reset just before).
+The machine is shared: CPU time is the fairer number.
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
-import math
+import os
+import subprocess
+import sys
+import tempfile
+import types
+from functools import partial
+from pathlib import Path
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
+from benchmarks.aggregate_reference import reference_em, reference_kmeans
+from benchmarks.timing import timed
 from models.aggregate import _horizon_steps, aggregate, endpoint_nms
 from models.mixture import TrajectoryMixture
-from tests.helpers_models import timed
 
 K, N_T, T = 20, 64, 80
 THRESHOLD, ITERATIONS = 2.0, 8
-FLOP_BOUND = 258e9
+# main before the k-means refinement and the numba backend (soft EM, float32 [N, N] cover).
+OLD_COMMIT = "6d2e5b00c92d5a7b46ca8bddbe6c03f58cbafe22"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def ensemble_like(batch: int, seed: int = 0) -> TrajectoryMixture:
@@ -46,58 +59,54 @@ def ensemble_like(batch: int, seed: int = 0) -> TrajectoryMixture:
     return TrajectoryMixture(logits, mean, log_std.expand(batch, K * N_T, T, 2).contiguous())
 
 
-def reference(mix: TrajectoryMixture, num_modes: int) -> TrajectoryMixture:
-    """The same algorithm, written plainly, one example at a time."""
-    steps = _horizon_steps(T, None)
-    outs = []
-    for b in range(mix.logits.shape[0]):
-        w, mu, var = mix.probs()[b], mix.mean[b], torch.exp(2 * mix.log_std[b])
-        pts = mu[:, steps] / THRESHOLD  # [N, H, 2]
-        dist = (pts[:, None] - pts[None]).square().sum(-1).mean(-1).sqrt()  # RMS over horizons
-        near = dist <= 1.0  # near[i, j]: a pick of i covers j
-        mass = torch.round(w * 2**23)  # as in `aggregate`: integer masses, exact ties
-        uncovered = torch.ones(len(w), dtype=torch.bool)
-        picks: list[int] = []
-        for _ in range(num_modes):
-            if uncovered.any():
-                score = (near.float() * (mass * uncovered)[None]).sum(-1)
-            else:
-                score = w * dist[:, picks].amin(-1).square()
-            score[picks] = -math.inf
-            pick = int(score.argmax())
-            picks.append(pick)
-            uncovered &= ~near[pick]
-        pi = torch.zeros(num_modes).index_add_(0, dist[:, picks].argmin(-1), w)
-        m_mu, m_var = mu[picks], var[picks]
-        for _ in range(ITERATIONS):
-            diff = mu[:, None] - m_mu[None]  # [N, M, T, 2]
-            loglik = (-0.5 * diff.square() / m_var - 0.5 * m_var.log()).sum((-2, -1))
-            resp = w[:, None] * torch.softmax(pi.clamp_min(1e-38).log() + loglik, -1)
-            alive = resp.sum(0) > 0
-            pi = resp.sum(0)
-            r = (resp / pi.clamp_min(1e-38))[..., None, None]
-            new_mu = (r * mu[:, None]).sum(0)
-            new_var = (r * (var[:, None] + (mu[:, None] - new_mu).square())).sum(0)
-            m_mu = torch.where(alive[:, None, None], new_mu, m_mu)
-            m_var = torch.where(alive[:, None, None], new_var, m_var)
-        outs.append(TrajectoryMixture(pi.clamp_min(1e-38).log(), m_mu, 0.5 * m_var.log()))
-    return TrajectoryMixture(
-        *(torch.stack(x) for x in zip(*((o.logits, o.mean, o.log_std) for o in outs), strict=True))
-    ).top(num_modes)
+def old_aggregate():
+    """`aggregate` as it was at `OLD_COMMIT` (from git), or None outside a git checkout."""
+    try:
+        source = subprocess.run(
+            ["git", "show", f"{OLD_COMMIT}:models/aggregate.py"],
+            cwd=ROOT, capture_output=True, text=True, check=True,
+        ).stdout  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    module = types.ModuleType("aggregate_old")
+    exec(compile(source, f"models/aggregate.py@{OLD_COMMIT[:7]}", "exec"), module.__dict__)
+    return module.aggregate
 
 
-def run(mix: TrajectoryMixture, num_modes: int) -> TrajectoryMixture:
-    return aggregate(mix, num_modes, threshold=THRESHOLD, iterations=ITERATIONS)
+def gap(got: TrajectoryMixture, want: TrajectoryMixture) -> float:
+    """Max abs difference of means, log stds and probabilities, each mode of `want` matched to
+    the mode of `got` with the nearest mean (probability ties may order modes either way)."""
+    far = (want.mean[:, :, None] - got.mean[:, None]).abs().flatten(3).amax(-1)  # [B, M, M]
+    idx = far.argmin(-1)
+    matched = got.gather(idx)
+    return max(
+        float((matched.mean - want.mean).abs().max()),
+        float((matched.log_std - want.log_std).abs().max()),
+        float((got.probs().gather(-1, idx) - want.probs()).abs().max()),
+    )
 
 
 def agreement(got: TrajectoryMixture, want: TrajectoryMixture) -> float:
-    """Max over the reference's live modes (p > 1e-6) of the ADE to the nearest mode of ours.
-
-    Modes are compared as a set: EM is sensitive to rounding where components compete, and a
-    component that lost all its mass keeps whatever parameters it had when it died.
-    """
+    """Max over the reference's live modes (p > 1e-6) of the ADE to the nearest mode of ours."""
     ade = (want.mean[:, :, None] - got.mean[:, None]).norm(dim=-1).mean(-1)  # [B, M, M]
     return float(ade.amin(-1)[want.probs() > 1e-6].max())
+
+
+def numba_first_call() -> tuple[float, float]:
+    """Seconds of the first `aggregate` in a fresh process: empty numba cache, then warm."""
+    code = (
+        "import time, torch; from models.aggregate import aggregate;"
+        "from benchmarks.bench_aggregate import ensemble_like; mix = ensemble_like(2);"
+        "t = time.perf_counter(); aggregate(mix, 6); print(time.perf_counter() - t)"
+    )
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        runs = [
+            subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True,
+                           capture_output=True, text=True).stdout
+            for _ in range(2)
+        ]  # fmt: skip
+    return float(runs[0]), float(runs[1])
 
 
 def peak_extra_mib(fn) -> float:
@@ -115,45 +124,79 @@ def peak_extra_mib(fn) -> float:
     return status("VmHWM:") - before
 
 
+def head(mix: TrajectoryMixture, b: int) -> TrajectoryMixture:
+    return TrajectoryMixture(mix.logits[:b], mix.mean[:b], mix.log_std[:b])
+
+
+def report(m: int, name: str, fn, batch: TrajectoryMixture, repeat: int, base):
+    """Times `fn(batch, m)`, prints its examples/s and the ratio to `base`; (ex/s, result).
+
+    Warms up with one call on the first example (numba's cache load, torch's allocator)."""
+    b = len(batch.logits)
+    fn(head(batch, 1), m)
+    wall, cpu, out = timed(lambda: fn(batch, m), repeat, warm_up=False)
+    rate = (b / wall, b / cpu)
+    ratio = f"{rate[0] / base[0]:>6.1f}x ({rate[1] / base[1]:>5.1f}x)" if base else ""
+    print(f"{m:>3} {name:<34} {b:>3} {rate[0]:>7.1f} ({rate[1]:>6.1f}) {ratio:>15}")
+    return rate, out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--ref-batch", type=int, default=2, help="examples for the slow reference")
+    parser.add_argument("--slow-batch", type=int, default=8, help="examples for the old / EM")
+    parser.add_argument("--ref-batch", type=int, default=2, help="examples for the references")
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(2)
     mix = ensemble_like(args.batch)
-    small = TrajectoryMixture(*(x[: args.ref_batch] for x in (mix.logits, mix.mean, mix.log_std)))
+    slow, small = head(mix, args.slow_batch), head(mix, args.ref_batch)
+    old = old_aggregate()
+    cold, warm = numba_first_call()
     print(
-        f"aggregate: B={args.batch}, {K}x{N_T}={K * N_T} modes, T={T}, threshold {THRESHOLD} m, "
-        f"{ITERATIONS} EM iterations, horizons {_horizon_steps(T, None)}, 2 threads; "
-        f"reference on {args.ref_batch} examples; ex/s by wall clock (cpu time)"
+        f"aggregate: {K}x{N_T}={K * N_T} modes, T={T}, threshold {THRESHOLD} m, {ITERATIONS} "
+        f"iterations, horizons {_horizon_steps(T, None)}, 2 threads, shared machine; "
+        f"ex/s by wall clock (cpu time); old = models/aggregate.py at {OLD_COMMIT[:7]}"
     )
-    print(
-        f"{'M':>3} {'ours ex/s':>16} {'reference ex/s':>16} {'speed-up':>15} "
-        f"{'endpoint_nms':>15} {'agree m':>8} {'GFLOP/s':>8} {'of bound':>8}"
-    )
+    print(f"numba, first call in a fresh process: {cold:.1f} s (compiles), {warm:.1f} s (cached)")
+    print(f"{'M':>3} {'path':<34} {'ex':>3} {'ex/s':>16} {'vs old':>15} {'gap':>8}  to")
     for m in (6, 64):
-        o_wall, o_cpu, _ = timed(lambda m=m: run(mix, m), args.repeat)
-        r_wall, r_cpu, want = timed(lambda m=m: reference(small, m), 1, warm_up=False)
-        n_wall, n_cpu, _ = timed(lambda m=m: endpoint_nms(mix, m, threshold=THRESHOLD), args.repeat)
-        agree = agreement(run(small, m), want)
-        with FlopCounterMode(display=False) as counter:
-            run(mix, m)
-        gflops = counter.get_total_flops() / o_wall / 1e9
-        b, r = args.batch, args.ref_batch
-        print(
-            f"{m:>3} {b / o_wall:>7.1f} ({b / o_cpu:>6.1f}) {r / r_wall:>7.2f} ({r / r_cpu:>6.2f}) "
-            f"{r_wall / r * b / o_wall:>6.0f}x ({r_cpu / r * b / o_cpu:>5.0f}x) "
-            f"{b / n_wall:>6.0f} ({b / n_cpu:>6.0f}) {agree:>8.1e} {gflops:>8.1f} "
-            f"{gflops * 1e9 / FLOP_BOUND:>8.1%}"
+        kw = {"threshold": THRESHOLD, "iterations": ITERATIONS}
+        slow_repeat = args.repeat if m == 6 else 1  # the old code takes minutes at M = 64
+        rows = [
+            ("kmeans, numba (default)", {}, mix, args.repeat),
+            ('kmeans, numba, variance="total"', {"variance": "total"}, mix, args.repeat),
+            ("kmeans, torch backend", {"backend": "torch"}, mix, args.repeat),
+            ("soft EM, numba cover", {"refine": "em"}, slow, slow_repeat),
+            ("no refinement", {"refine": "none"}, mix, args.repeat),
+        ]
+        base = old_out = None
+        if old is not None:
+            base, old_out = report(m, f"old: soft EM ({OLD_COMMIT[:7]})", partial(old, **kw),
+                                   slow, slow_repeat, None)  # fmt: skip
+        for name, extra, batch, repeat in rows:
+            _, out = report(m, name, partial(aggregate, **kw, **extra), batch, repeat, base)
+            if extra.get("refine") == "em":
+                ours = aggregate(small, m, **kw, refine="em")
+                if old_out is not None:
+                    print(f"{'':>56} {gap(out, old_out):>8.1e}  old (same inputs)")
+                print(f"{'':>56} {agreement(ours, reference_em(small, m, **kw)):>8.1e}  "
+                      "reference_em (ADE, m)")  # fmt: skip
+            elif "refine" not in extra:
+                want = reference_kmeans(small, m, **kw, variance=extra.get("variance", "members"))
+                print(f"{'':>56} {gap(aggregate(small, m, **kw, **extra), want):>8.1e}  "
+                      "reference_kmeans (max abs)")  # fmt: skip
+        report(
+            m, "endpoint_nms", partial(endpoint_nms, threshold=THRESHOLD), mix, args.repeat, base
         )
+        report(m, "reference_kmeans (per example)", partial(reference_kmeans, **kw), small, 1, base)
+        report(m, "reference_em (per example)", partial(reference_em, **kw), small, 1, base)
     big = ensemble_like(64)
-    peak = peak_extra_mib(lambda: run(big, 64))
+    peak = peak_extra_mib(lambda: aggregate(big, 64))
     print(
-        f"peak memory aggregating B=64 x 1280 modes -> 64: {peak:.0f} MiB above the inputs "
-        "(bound: at most two float32 [chunk, N, N] buffers of max_pairs = 2^22 entries, 32 MiB, "
-        "whatever B, plus O(chunk x N x T) EM moments and the O(B x M x T) output)"
+        f"peak memory aggregating B=64 x 1280 modes -> 64 (k-means, numba): {peak:.0f} MiB above "
+        "the inputs (neighbour lists per thread, O(B x N x (H + iterations)) points and "
+        "assignments, the O(B x M x T) output)"
     )
 
 

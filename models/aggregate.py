@@ -9,23 +9,51 @@ two stages:
    the most not-yet-covered probability mass and mark that neighbourhood covered. Once
    everything is covered and fewer than M modes are picked, pick by mass times squared distance
    to the nearest pick (a deterministic k-means++ step), so exactly M modes come out.
-2. EM refinement, `iterations` times, of an M-component trajectory GMM fitted to the input modes
-   taken as weighted points (their means, weights pi_j):
-   E: responsibilities r_jm ∝ pi_m N(mu_j | mu_m, Sigma_m) over all T steps;
-   M: pi_m = sum_j pi_j r_jm; mu_m = the r-weighted mean of the mu_j; Sigma_m by moment matching
-   the r-weighted mixture of the input Gaussians, i.e. the mean input variance plus the spread
-   of the input means around mu_m (law of total variance, per step and axis).
-   The start is the greedy picks, each with the mass of the input modes nearest to it.
+2. Refinement, `iterations` times, by `refine`; the picks are the start.
+   - "kmeans" (default; the paper's "iterative refinement stage similar to KMeans clustering
+     starting from the initial set of modes"): assign every input mode to its nearest centre by
+     the cover's distance (ties to the lower centre), then move every centre to the
+     probability-weighted mean of its members' means; its weight is their total mass. A centre
+     left without mass stays where it is, with weight 0, and comes out with the parameters its
+     members gave it the last time it had any (the pick's own mean and std if it never had).
+     Variances are computed once, at the end, from the final members, per step and axis: their
+     weighted mean variance (`variance="members"`), plus the weighted spread of their means
+     around the centre (`"total"`, the law of total variance). The assignments read a centre at
+     the horizons only, and a weighted mean's horizon points are its members' weighted mean
+     horizon points, so the iterations run on the `[N, 2H]` horizon points and the whole
+     trajectories are averaged once, at the end.
+   - "em": soft EM of an M-component trajectory GMM fitted to the input modes taken as
+     weighted points (their means, weights pi_j):
+     E: responsibilities r_jm ∝ pi_m N(mu_j | mu_m, Sigma_m) over all T steps;
+     M: pi_m = sum_j pi_j r_jm; mu_m = the r-weighted mean of the mu_j; Sigma_m by moment
+     matching the r-weighted mixture of the input Gaussians, i.e. the mean input variance plus
+     the spread of the input means around mu_m (law of total variance, per step and axis).
+     It starts from the picks, each with the mass of the input modes nearest to it.
+   - "none", or `iterations=0` with any method: the picks with the mass of the input modes
+     nearest to them, each with its own mean and std.
 
-Cost, per example with N input modes, T steps, H horizons: the neighbour matrix `[N, N]` is one
-`[N, 2H + 2] x [2H + 2, N]` matmul on the horizon points (never `[N, N, T]`); the greedy stage is
-one mat-vec on it plus row updates that read each row at most once in all; an EM iteration is
-two `[N, ~3T] x [~3T, M]` matmuls. Examples run batched, in chunks of `max_pairs // N^2`, so
-pairwise memory is at most two `max_pairs` float32 buffers (the neighbour matrix and, when one
-pick covers every mode at once, the rows it gathers): 32 MiB by default, whatever the batch
-size.
-Nothing is random: equal inputs give equal outputs; the greedy's scores are exact, so its ties
-go to the lowest mode index (with TF32 matmuls enabled on a GPU they are not exact).
+Two implementations compute the cover and the k-means, held equal by the tests:
+- `backend="numba"` (the default for CPU tensors; `models.aggregate_numba`): one example at a
+  time, `torch.get_num_threads()` threads over the batch. The cover finds neighbour lists by
+  sorting the modes along one coordinate and testing only the pairs close on it (a few % of
+  the N^2 pairs for an ensemble's modes, all of them when every mode is within one threshold
+  of every other), then keeps the greedy's scores up to date on the lists; k-means costs
+  O(M N H) per iteration; the moments one float64 pass over the `[N, T, 2]` means and
+  variances.
+- `backend="torch"` (the default elsewhere, e.g. CUDA): batched. The neighbour matrix `[N, N]`
+  is one `[N, 2H + 2] x [2H + 2, N]` float64 matmul on the horizon points (never `[N, N, T]`);
+  the greedy is one mat-vec on it plus row updates that read each row at most once in all;
+  k-means is `[N, M]` distances per iteration; the moments are `[M, N] x [N, 2T]` float64
+  matmuls.
+Soft EM is torch on every device: an iteration is two `[N, ~3T] x [~3T, M]` matmuls.
+Memory: the torch cover, the torch moments and EM run on chunks of `max_pairs // N^2` examples
+(the float64 `[chunk, N, N]` neighbour matrix plus the rows it gathers: 64 MiB by default); the
+numba backend needs no chunks: per example, neighbour lists (a few % of N^2 indices, 8 bytes
+each, for an ensemble), the `[N, 2H]` points and the `[A, N]` assignments, and it reads the
+means and log stds in place.
+Nothing is random: equal inputs give equal outputs. The greedy's scores are exact integers, so
+its ties go to the lowest mode index, and distances are float64 on both backends, so they agree
+except for a pair within ~1e-13 of the threshold or a mode that far from equidistant.
 
 `endpoint_nms` is the cheap baseline (MTR-style): keep the most probable mode, drop every mode
 whose endpoint lies within `threshold` of a kept one, repeat.
@@ -34,14 +62,18 @@ whose endpoint lies within `threshold` of a kept one, repeat.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
+import numpy as np
 import torch
 
 from models.mixture import TrajectoryMixture
 
 # Default horizons as fractions of the future: 3, 5 and 8 s of WOMD's 8 s.
 HORIZON_FRACTIONS = (3 / 8, 5 / 8, 1.0)
+REFINE = ("kmeans", "em", "none")
+VARIANCE = ("members", "total")
+BACKENDS = ("auto", "numba", "torch")
 _MASS_QUANTA = 2.0**23  # see _greedy_cover
 # Above e^-40 (4e-18): the most mass a component gets from floored responsibilities alone.
 _DEAD_MASS = 1e-15
@@ -55,6 +87,9 @@ def aggregate(
     horizons: Sequence[int] | None = None,
     iterations: int = 8,
     max_pairs: int = 2**22,
+    refine: str = "kmeans",
+    variance: str = "members",
+    backend: str = "auto",
 ) -> TrajectoryMixture:
     """Aggregates a mixture of N modes into one of `num_modes` modes.
 
@@ -66,9 +101,14 @@ def aggregate(
             the RMS over horizons of displacement / threshold, neighbours at most 1).
         horizons: Future step indices at which distances are taken; default the steps at
             `HORIZON_FRACTIONS` of T (29, 49, 79 for T = 80).
-        iterations: EM refinement iterations; 0 returns the greedy picks with the mass of
-            their nearest input modes.
-        max_pairs: Mode pairs per chunk of examples (sets peak memory, not the result).
+        iterations: Refinement iterations; 0 returns the greedy picks with the mass of their
+            nearest input modes, whatever `refine`.
+        max_pairs: Sets the chunks of examples, so peak memory (not the result); see the module
+            docstring.
+        refine: "kmeans" (hard assignments, the paper's), "em" (soft EM) or "none".
+        variance: With "kmeans": "members" (the members' weighted mean variance) or "total"
+            (plus the spread of their means around the centre).
+        backend: "numba" (CPU tensors only), "torch", or "auto" (numba on CPU, else torch).
 
     Returns:
         A mixture `[..., M]`, most probable mode first, probabilities summing to 1.
@@ -77,7 +117,7 @@ def aggregate(
     if num_modes == n:
         return mixture
     steps = _horizon_steps(mixture.num_steps, horizons)
-    thr = torch.as_tensor(threshold, dtype=mixture.mean.dtype, device=mixture.mean.device)
+    thr = torch.as_tensor(threshold, dtype=torch.float64, device=mixture.mean.device)
     thr = thr.expand(len(steps)) if thr.dim() == 0 else thr
     if thr.shape != (len(steps),):
         raise ValueError(f"threshold: need 1 or {len(steps)} values (one per horizon), got {thr}")
@@ -85,15 +125,48 @@ def aggregate(
         raise ValueError(f"iterations: must be >= 0, got {iterations}")
     if max_pairs < 1:
         raise ValueError(f"max_pairs: must be >= 1, got {max_pairs}")
+    for key, value, allowed in [
+        ("refine", refine, REFINE),
+        ("variance", variance, VARIANCE),
+        ("backend", backend, BACKENDS),
+    ]:
+        if value not in allowed:
+            raise ValueError(f"{key}: must be one of {', '.join(allowed)}, got {value!r}")
+    cpu = mixture.mean.device.type == "cpu"
+    if backend == "numba" and not cpu:
+        raise ValueError(f"backend: numba runs on CPU tensors, got {mixture.mean.device}")
+    use_numba = backend == "numba" or (backend == "auto" and cpu)
 
     flat = _flatten(mixture)
-    w = flat.probs()
-    chunk = max(1, max_pairs // (n * n))
-    parts = [
-        _aggregate_chunk(w[c], flat.mean[c], flat.log_std[c], steps, thr, num_modes, iterations)
-        for c in (slice(i, i + chunk) for i in range(0, len(w), chunk))
-    ]
-    out = TrajectoryMixture(*(torch.cat(p) for p in zip(*parts, strict=True)))
+    w, mean, log_std = flat.probs(), flat.mean, flat.log_std
+    # Horizon points scaled so that the neighbour distance is their plain Euclidean distance.
+    at = torch.stack([mean[:, :, s] for s in steps], 2).double()  # [B, N, H, 2]
+    points = (at / (thr[:, None] * math.sqrt(len(steps)))).flatten(2)
+    kmeans = refine == "kmeans" and iterations > 0
+    num_assign = iterations if kmeans else 1
+    pair_chunk = max(1, max_pairs // (n * n))
+    if use_numba:
+        picks, hist = _cover_and_assign_numba(w, points, num_modes, num_assign)
+    else:
+        picks, hist = _by_chunks(
+            lambda c: _cover_and_assign(w[c], points[c], num_modes, num_assign), len(w), pair_chunk
+        )
+
+    if kmeans:
+        out = _kmeans_result(w, mean, log_std, picks, hist, variance, use_numba, pair_chunk)
+    else:
+        # The picks, each with the mass of the input modes nearest to it.
+        start = w.new_zeros(len(w), num_modes).scatter_add_(1, hist[:, 0], w)
+        log_pi = torch.log(start.clamp_min(torch.finfo(w.dtype).tiny))
+        out = TrajectoryMixture(log_pi, *_gather(picks, mean, log_std))
+    if refine == "em" and iterations:
+        out = TrajectoryMixture(
+            *_by_chunks(
+                lambda c: _em(w[c], mean[c], log_std[c], picks[c], log_pi[c], iterations),
+                len(w),
+                pair_chunk,
+            )
+        )
     return _unflatten(out.top(num_modes), mixture.batch_shape)
 
 
@@ -174,30 +247,244 @@ def _unflatten(mixture: TrajectoryMixture, batch_shape: torch.Size) -> Trajector
     )
 
 
-def _aggregate_chunk(
+def _chunks(total: int, size: int) -> Iterator[slice]:
+    return (slice(i, min(i + size, total)) for i in range(0, total, size))
+
+
+def _by_chunks(fn, total: int, size: int) -> tuple[torch.Tensor, ...]:
+    """`fn(chunk)` over chunks of the batch, its tuple of outputs concatenated along dim 0."""
+    return tuple(torch.cat(p) for p in zip(*map(fn, _chunks(total, size)), strict=True))
+
+
+def _quantized(w: torch.Tensor) -> torch.Tensor:
+    # Masses as integer multiples of 2^-23: every greedy score is then an exact integer (all sums
+    # stay below 2^24), so equal neighbourhood masses tie exactly and the lowest index wins,
+    # whatever the summation order, device or backend.
+    return torch.round(w * _MASS_QUANTA)
+
+
+def _gather(picks: torch.Tensor, *modes: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The picked modes `[B, M, T, 2]` of each `[B, N, T, 2]` tensor."""
+    idx = picks[..., None, None].expand(-1, -1, *modes[0].shape[2:])
+    return tuple(x.gather(1, idx) for x in modes)
+
+
+def _kmeans_result(
     w: torch.Tensor,
     mean: torch.Tensor,
     log_std: torch.Tensor,
-    steps: list[int],
-    thr: torch.Tensor,
+    picks: torch.Tensor,
+    hist: torch.Tensor,
+    variance: str,
+    use_numba: bool,
+    chunk: int,
+) -> TrajectoryMixture:
+    """The k-means output (unsorted) from the assignments `hist [B, A, N]`."""
+    num_modes = picks.shape[1]
+    if use_numba:
+        mass, mu, var, last = _moments_numba(w, mean, log_std, hist, num_modes, variance)
+    else:
+        mass, mu, var, last = _moments(w, mean, log_std, hist, num_modes, variance, chunk)
+    # A centre that never had mass keeps its pick's mean and std.
+    dead = (last < 0)[..., None, None]
+    pick_mean, pick_log_std = _gather(picks, mean, log_std)
+    shape = pick_mean.shape
+    return TrajectoryMixture(
+        torch.log(mass.to(w.dtype).clamp_min(torch.finfo(w.dtype).tiny)),
+        torch.where(dead, pick_mean, mu.view(shape).to(mean.dtype)),
+        torch.where(dead, pick_log_std, (0.5 * var.log()).view(shape).to(mean.dtype)),
+    )
+
+
+def _cover_and_assign(
+    w: torch.Tensor, points: torch.Tensor, num_modes: int, num_assign: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Torch backend of the cover and the k-means assignments, on weights `w [b, N]` and the
+    float64 scaled points `[b, N, F]`: picks `[b, M]` and assignments `hist [b, A, N]`."""
+    picks = _greedy_cover(w, points, num_modes)
+    return picks, _assign(w.double(), points, picks, num_assign)
+
+
+def _greedy_cover(w: torch.Tensor, points: torch.Tensor, num_modes: int) -> torch.Tensor:
+    """Stage 1: M mode indices `[b, M]` from weights `w [b, N]` and scaled points `[b, N, F]`."""
+    b = w.shape[0]
+    rows = torch.arange(b, device=w.device)
+    within = _within(points)  # [b, N, N]: within[j, i] = 1 if a pick of i covers j
+    mass = _quantized(w).double()
+    score = torch.bmm(mass[:, None], within)[:, 0]  # the uncovered mass each pick would cover
+    uncovered = torch.ones_like(w, dtype=torch.bool)
+    chosen = torch.zeros_like(uncovered)
+    min_d2 = torch.full_like(points[..., 0], math.inf)  # squared distance to the nearest pick
+    w = w.double()
+    picks = []
+    for _ in range(num_modes):
+        key = torch.where(uncovered.any(-1, keepdim=True), score, w * min_d2)
+        pick = key.masked_fill_(chosen, -math.inf).argmax(-1)
+        picks.append(pick)
+        chosen[rows, pick] = True
+        d2 = (points - points[rows, pick][:, None]).square().sum(-1)  # [b, N]
+        min_d2 = torch.minimum(min_d2, d2)
+        newly = (d2 <= 1.0) & uncovered
+        uncovered ^= newly
+        # Keep score_i = sum over uncovered j of mass_j within[j, i] by subtracting the rows of
+        # the newly covered j only, so all iterations together read each row at most once.
+        # (That holds whichever test decides "covered"; the direct d2 <= 1 may differ from
+        # `within` by rounding at the threshold, and saves reading a column of it.) topk finds
+        # the rows, padded with weight-0 ones where an example has fewer.
+        k = int(newly.sum(-1).max())
+        if k:
+            m_new, idx = torch.topk(mass * newly, k, dim=-1, sorted=False)  # [b, k]
+            score -= torch.bmm(m_new[:, None], within[rows[:, None], idx])[:, 0]
+    return torch.stack(picks, -1)
+
+
+def _within(points: torch.Tensor) -> torch.Tensor:
+    """`[b, N, N]` 0/1 (float64): 1 where two points `[b, N, F]` (float64) are within 1.
+
+    |p - q|^2 = |p|^2 + |q|^2 - 2 p.q as one matmul of [p, |p|^2, 1] against [-2q, 1, |q|^2],
+    thresholded in place, after centring the points (fewer digits lost). Rounding may make it
+    asymmetric by a hair at the threshold; the greedy reads it one way only (row j, column i:
+    does a pick of i cover j).
+    """
+    points = points - points.mean(1, keepdim=True)
+    sq = points.square().sum(-1, keepdim=True)
+    one = torch.ones_like(sq)
+    left = torch.cat([points, sq, one], -1)
+    right = torch.cat([-2 * points, one, sq], -1)
+    return torch.bmm(left, right.mT).le_(1.0)
+
+
+def _assign(
+    w: torch.Tensor, points: torch.Tensor, picks: torch.Tensor, num_assign: int
+) -> torch.Tensor:
+    """`hist [b, A, N]`: A nearest-centre assignments of the points `[b, N, F]` (weights `w`
+    float64), the centres starting at the picks and moved to their members' weighted mean
+    between assignments (an empty centre stays)."""
+    b, _, f = points.shape
+    m = picks.shape[1]
+    centre = points[torch.arange(b, device=w.device)[:, None], picks]  # [b, M, F]
+    hist = []
+    for k in range(num_assign):
+        if k:
+            label = hist[-1]
+            mass = w.new_zeros(b, m).scatter_add_(1, label, w)[..., None]
+            acc = w.new_zeros(b, m, f).scatter_add_(
+                1, label[..., None].expand(-1, -1, f), w[..., None] * points
+            )
+            centre = torch.where(mass > 0, acc / mass, centre)
+        hist.append((points[:, :, None] - centre[:, None]).square().sum(-1).argmin(-1))
+    return torch.stack(hist, 1)
+
+
+def _moments(
+    w: torch.Tensor,
+    mean: torch.Tensor,
+    log_std: torch.Tensor,
+    hist: torch.Tensor,
     num_modes: int,
+    variance: str,
+    chunk: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Torch backend of the k-means output: each centre's members' weighted moments.
+
+    A centre's members are the modes the last assignment that gave it mass assigned to it.
+
+    Args:
+        w: Weights `[B, N]`.
+        mean, log_std: The input modes `[B, N, T, 2]`.
+        hist: Assignments `[B, A, N]`.
+        num_modes: M.
+        variance: "members" or "total".
+        chunk: Examples per chunk (memory `[chunk, M, N]` and `[chunk, N, 2T]` float64).
+
+    Returns:
+        float64 masses `[B, M]` under the final assignment, means and variances `[B, M, 2T]`,
+        and `last [B, M]`, the assignment the members come from (-1: none; mean and variance
+        are then meaningless).
+    """
+    b, a, n = hist.shape
+    w = w.double()
+    masses = w.new_zeros(b, a, num_modes).scatter_add_(2, hist, w[:, None].expand(-1, a, -1))
+    steps = torch.arange(a, device=w.device)[None, :, None]
+    last = torch.where(masses > 0, steps, -1).amax(1)  # [B, M]
+
+    def one_chunk(c: slice) -> tuple[torch.Tensor, torch.Tensor]:
+        label = hist[c].gather(1, last[c].clamp_min(0)[..., None].expand(-1, -1, n))  # [b, M, N]
+        centres = torch.arange(num_modes, device=w.device)[None, :, None]
+        resp = (label == centres) * w[c, None]  # [b, M, N]: w_j where j is a member of m
+        s = resp.sum(-1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
+        x = mean[c].flatten(2).double()
+        mu = torch.bmm(resp, x) / s
+        var = torch.bmm(resp, torch.exp(2 * log_std[c].flatten(2).double())) / s
+        if variance == "total":  # E[x^2] - E[x]^2 in float64: ~1e-12 m^2 off for means ~100 m
+            var += (torch.bmm(resp, x.square()) / s - mu.square()).clamp_min(0)
+        return mu, var
+
+    mu, var = _by_chunks(one_chunk, b, chunk)
+    return masses[:, -1], mu, var, last
+
+
+def _cover_and_assign_numba(
+    w: torch.Tensor, points: torch.Tensor, num_modes: int, num_assign: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The numba backend of `_cover_and_assign`, on the whole batch (memory O(N) per example
+    beyond the neighbour lists)."""
+    from models import aggregate_numba  # here: numba loads (and compiles) on first use only
+
+    b, n = w.shape
+    picks = np.empty((b, num_modes), np.int64)
+    hist = np.empty((b, num_assign, n), np.int64)
+    aggregate_numba.cover_and_assign(
+        w.detach().double().numpy(),
+        _quantized(w.detach()).to(torch.int64).numpy(),
+        points.detach().contiguous().numpy(),
+        picks,
+        hist,
+        torch.get_num_threads(),
+    )
+    return torch.from_numpy(picks), torch.from_numpy(hist)
+
+
+def _moments_numba(
+    w: torch.Tensor,
+    mean: torch.Tensor,
+    log_std: torch.Tensor,
+    hist: torch.Tensor,
+    num_modes: int,
+    variance: str,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The numba backend of `_moments` (the same results, in one pass without chunks)."""
+    from models import aggregate_numba
+
+    b, n, t, _ = mean.shape
+    mass = np.empty((b, num_modes))
+    mu = np.empty((b, num_modes, 2 * t))
+    var = np.empty_like(mu)
+    last = np.empty((b, num_modes), np.int64)
+    aggregate_numba.moments(
+        w.detach().double().numpy(),
+        mean.detach().reshape(b, n, 2 * t).contiguous().numpy(),
+        log_std.detach().reshape(b, n, 2 * t).contiguous().numpy(),
+        hist.numpy(), variance == "total", mass, mu, var, last, torch.get_num_threads(),
+    )  # fmt: skip
+    return (torch.from_numpy(a) for a in (mass, mu, var, last))
+
+
+def _em(
+    w: torch.Tensor,
+    mean: torch.Tensor,
+    log_std: torch.Tensor,
+    picks: torch.Tensor,
+    log_pi: torch.Tensor,
     iterations: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Both stages on one chunk: weights `w [b, N]`, `mean, log_std [b, N, T, 2]` -> (logits,
-    mean, log_std) of M modes, unsorted."""
+    """Soft EM on one chunk: weights `w [b, N]`, `mean, log_std [b, N, T, 2]`, starting from
+    the picks `[b, M]` with log weights `log_pi [b, M]` -> (logits, mean, log_std) of M modes,
+    unsorted."""
     b, _, t, _ = mean.shape
+    num_modes = picks.shape[1]
     tiny = torch.finfo(w.dtype).tiny
-    # Horizon points scaled so that the neighbour distance is their plain Euclidean distance.
-    points = (mean[:, :, steps] / (thr[:, None] * math.sqrt(len(steps)))).flatten(2)  # [b, N, 2H]
-    picks = _greedy_cover(w, points, num_modes)  # [b, M]
     rows = torch.arange(b, device=w.device)[:, None]
-
-    # Start: the picks, each with the mass of the input modes nearest to it.
-    nearest = torch.cdist(points, points[rows, picks]).argmin(-1)  # [b, N]
-    log_pi = torch.log(w.new_zeros(b, num_modes).scatter_add_(1, nearest, w).clamp_min(tiny))
-    if iterations == 0:
-        return log_pi, mean[rows, picks], log_std[rows, picks]
-
     # EM on the flattened trajectories [b, N, D = 2T], centred per example for float32 accuracy.
     x = mean.flatten(2)
     centre = (w[..., None] * x).sum(1, keepdim=True)
@@ -231,52 +518,3 @@ def _aggregate_chunk(
         log_pi = torch.log(mass.clamp_min(tiny))
     mu = (mu + centre).view(b, num_modes, t, 2)
     return log_pi, mu, 0.5 * var.log().view(b, num_modes, t, 2)
-
-
-def _greedy_cover(w: torch.Tensor, points: torch.Tensor, num_modes: int) -> torch.Tensor:
-    """Stage 1: M mode indices `[b, M]` from weights `w [b, N]` and scaled points `[b, N, 2H]`."""
-    b = w.shape[0]
-    rows = torch.arange(b, device=w.device)
-    within = _within(points)  # [b, N, N]: within[j, i] = 1 if a pick of i covers j
-    # Masses as integer multiples of 2^-23: every score below is then an exact integer in
-    # float32 (all sums stay below 2^24), so equal neighbourhood masses tie exactly and the
-    # lowest index wins, whatever the summation order or device.
-    mass = torch.round(w * _MASS_QUANTA)
-    score = torch.bmm(mass[:, None], within)[:, 0]  # the uncovered mass each pick would cover
-    uncovered = torch.ones_like(w, dtype=torch.bool)
-    chosen = torch.zeros_like(uncovered)
-    min_d2 = torch.full_like(w, math.inf)  # squared distance to the nearest pick
-    picks = []
-    for _ in range(num_modes):
-        key = torch.where(uncovered.any(-1, keepdim=True), score, w * min_d2)
-        pick = key.masked_fill_(chosen, -math.inf).argmax(-1)
-        picks.append(pick)
-        chosen[rows, pick] = True
-        d2 = (points - points[rows, pick][:, None]).square().sum(-1)  # [b, N]
-        min_d2 = torch.minimum(min_d2, d2)
-        newly = (d2 <= 1.0) & uncovered
-        uncovered ^= newly
-        # Keep score_i = sum over uncovered j of mass_j within[j, i] by subtracting the rows of
-        # the newly covered j only, so all iterations together read each row at most once.
-        # (That holds whichever test decides "covered"; the direct d2 <= 1 may differ from
-        # `within` by rounding at the threshold, and saves reading a column of it.) topk finds
-        # the rows, padded with weight-0 ones where an example has fewer.
-        k = int(newly.sum(-1).max())
-        if k:
-            m_new, idx = torch.topk(mass * newly, k, dim=-1, sorted=False)  # [b, k]
-            score -= torch.bmm(m_new[:, None], within[rows[:, None], idx])[:, 0]
-    return torch.stack(picks, -1)
-
-
-def _within(points: torch.Tensor) -> torch.Tensor:
-    """`[b, N, N]` float 0/1: 1 where two points `[b, N, F]` are within distance 1.
-
-    |p - q|^2 = |p|^2 + |q|^2 - 2 p.q as one matmul of [p, |p|^2, 1] against [-2q, 1, |q|^2],
-    thresholded in place. Rounding may make it asymmetric by a hair at the threshold; the greedy
-    reads it one way only (row j, column i: does a pick of i cover j).
-    """
-    sq = points.square().sum(-1, keepdim=True)
-    one = torch.ones_like(sq)
-    left = torch.cat([points, sq, one], -1)
-    right = torch.cat([-2 * points, one, sq], -1)
-    return torch.bmm(left, right.mT).le_(1.0)
