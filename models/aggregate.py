@@ -74,7 +74,8 @@ HORIZON_FRACTIONS = (3 / 8, 5 / 8, 1.0)
 REFINE = ("kmeans", "em", "none")
 VARIANCE = ("members", "total")
 BACKENDS = ("auto", "numba", "torch")
-_MASS_QUANTA = 2.0**23  # see _greedy_cover
+_MASS_QUANTA = 2.0**23  # see _quantized
+_STD_BUFFER = 2**21  # elements of the numba moments' std buffer (8 MiB in float32)
 # Above e^-40 (4e-18): the most mass a component gets from floored responsibilities alone.
 _DEAD_MASS = 1e-15
 
@@ -139,17 +140,23 @@ def aggregate(
 
     flat = _flatten(mixture)
     w, mean, log_std = flat.probs(), flat.mean, flat.log_std
-    # Horizon points scaled so that the neighbour distance is their plain Euclidean distance.
-    at = torch.stack([mean[:, :, s] for s in steps], 2).double()  # [B, N, H, 2]
-    points = (at / (thr[:, None] * math.sqrt(len(steps)))).flatten(2)
+    # The horizon points `x[..., cols] * scale` [B, N, 2H] (float64), scaled so that the
+    # neighbour distance is their plain Euclidean distance.
+    x = mean.flatten(2)  # [B, N, 2T]
+    cols = torch.tensor([2 * s + axis for s in steps for axis in (0, 1)], device=x.device)
+    scale = (1.0 / (thr * math.sqrt(len(steps)))).repeat_interleave(2)
     kmeans = refine == "kmeans" and iterations > 0
     num_assign = iterations if kmeans else 1
     pair_chunk = max(1, max_pairs // (n * n))
     if use_numba:
-        picks, hist = _cover_and_assign_numba(w, points, num_modes, num_assign)
+        picks, hist = _cover_and_assign_numba(w, x, cols, scale, num_modes, num_assign)
     else:
         picks, hist = _by_chunks(
-            lambda c: _cover_and_assign(w[c], points[c], num_modes, num_assign), len(w), pair_chunk
+            lambda c: _cover_and_assign(
+                w[c], x[c].index_select(2, cols).double() * scale, num_modes, num_assign
+            ),
+            len(w),
+            pair_chunk,
         )
 
     if kmeans:
@@ -425,10 +432,15 @@ def _moments(
 
 
 def _cover_and_assign_numba(
-    w: torch.Tensor, points: torch.Tensor, num_modes: int, num_assign: int
+    w: torch.Tensor,
+    x: torch.Tensor,
+    cols: torch.Tensor,
+    scale: torch.Tensor,
+    num_modes: int,
+    num_assign: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The numba backend of `_cover_and_assign`, on the whole batch (memory O(N) per example
-    beyond the neighbour lists)."""
+    """The numba backend of `_cover_and_assign`, on the whole batch, from the means `x
+    [B, N, 2T]` (it takes the points `x[..., cols] * scale` itself)."""
     from models import aggregate_numba  # here: numba loads (and compiles) on first use only
 
     b, n = w.shape
@@ -437,7 +449,9 @@ def _cover_and_assign_numba(
     aggregate_numba.cover_and_assign(
         w.detach().double().numpy(),
         _quantized(w.detach()).to(torch.int64).numpy(),
-        points.detach().contiguous().numpy(),
+        x.detach().contiguous().numpy(),
+        cols.numpy(),
+        scale.numpy(),
         picks,
         hist,
         torch.get_num_threads(),
@@ -453,7 +467,7 @@ def _moments_numba(
     num_modes: int,
     variance: str,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The numba backend of `_moments` (the same results, in one pass without chunks)."""
+    """The numba backend of `_moments` (the same results, one pass over the inputs)."""
     from models import aggregate_numba
 
     b, n, t, _ = mean.shape
@@ -461,12 +475,19 @@ def _moments_numba(
     mu = np.empty((b, num_modes, 2 * t))
     var = np.empty_like(mu)
     last = np.empty((b, num_modes), np.int64)
-    aggregate_numba.moments(
-        w.detach().double().numpy(),
-        mean.detach().reshape(b, n, 2 * t).contiguous().numpy(),
-        log_std.detach().reshape(b, n, 2 * t).contiguous().numpy(),
-        hist.numpy(), variance == "total", mass, mu, var, last, torch.get_num_threads(),
-    )  # fmt: skip
+    w64 = w.detach().double().numpy()
+    x = mean.detach().reshape(b, n, 2 * t).contiguous()
+    log_std = log_std.detach().reshape(b, n, 2 * t)
+    # The stds by torch's vectorised exp (numba's scalar one takes 3x as long as all the rest),
+    # a few examples at a time into one buffer (fresh pages for every example cost as much).
+    chunk = max(1, _STD_BUFFER // (n * 2 * t))
+    buffer = torch.empty(min(b, chunk), n, 2 * t, dtype=mean.dtype)
+    for c in _chunks(b, chunk):
+        std = torch.exp(log_std[c], out=buffer[: c.stop - c.start]).numpy()
+        aggregate_numba.moments(
+            w64[c], x[c].numpy(), std, hist[c].numpy(), variance == "total",
+            mass[c], mu[c], var[c], last[c], torch.get_num_threads(),
+        )  # fmt: skip
     return (torch.from_numpy(a) for a in (mass, mu, var, last))
 
 

@@ -3,10 +3,13 @@
 They compute what the torch functions in `models.aggregate` compute (the tests hold the two
 equal), one example at a time on numpy arrays, without the `[N, N]` neighbour matrix: modes
 sorted along their widest scaled coordinate are tested only against those within 1 on that
-coordinate (a pair further apart on one coordinate is further apart overall), and the neighbour
-lists found so (CSR) drive the greedy's score updates. For an ensemble whose modes spread over
-many thresholds that is a small share of the N^2 pairs; for modes all within one threshold it
-degrades to all pairs, as the matrix would.
+coordinate (a pair further apart on one coordinate is further apart overall; the second widest
+coordinate rejects most of the rest before the whole distance is taken), and the neighbour lists
+found so (CSR) drive the greedy's score updates. For an ensemble whose modes spread over many
+thresholds that is a small share of the N^2 pairs (20 x 64 modes in `bench_aggregate`: 53k
+window pairs, 14k neighbours, of 819k); for modes all within one threshold it degrades to all
+pairs, as the matrix would. k-means stops early once an assignment repeats (all later ones would
+be the same). Every distance is summed over the coordinates in order, in float64, as in torch.
 
 The kernels release the GIL; `cover_and_assign` and `moments` split a batch over threads (plain
 Python threads, not numba's parallel layer, which aborts the process when two threads enter it).
@@ -22,26 +25,32 @@ import numpy as np
 
 
 def cover_and_assign(
-    w: np.ndarray, mass: np.ndarray, points: np.ndarray, picks: np.ndarray, hist: np.ndarray,
-    threads: int,
+    w: np.ndarray, mass: np.ndarray, x: np.ndarray, cols: np.ndarray, scale: np.ndarray,
+    picks: np.ndarray, hist: np.ndarray, threads: int,
 ) -> None:  # fmt: skip
     """Greedy cover and k-means assignments, in place, for a batch.
 
     Args:
         w: Mode weights `[B, N]` float64.
         mass: The same weights as integer quanta `[B, N]` int64 (the greedy's exact scores).
-        points: Scaled horizon points `[B, N, F]` float64 (neighbours within distance 1).
+        x: Mode means `[B, N, D]`; the points (neighbours within distance 1) are the float64
+            `x[..., cols] * scale`, `[B, N, F]`.
+        cols: Columns of `x` at the horizons `[F]` int64.
+        scale: Their scales `[F]` float64.
         picks: Output `[B, M]` int64: the cover's picks, in pick order.
         hist: Output `[B, A, N]` int64: assignment k of each mode to its nearest centre, the
             centres starting at the picks and moved to their members' weighted mean between
             assignments.
         threads: Threads to split the batch over.
     """
-    _threaded(_cover_assign_batch, threads, w, mass, points, picks, hist)
+    _threaded(
+        lambda w, mass, x, picks, hist: _cover_assign_batch(w, mass, x, cols, scale, picks, hist),
+        threads, w, mass, x, picks, hist,
+    )  # fmt: skip
 
 
 def moments(
-    w: np.ndarray, x: np.ndarray, log_std: np.ndarray, hist: np.ndarray, total: bool,
+    w: np.ndarray, x: np.ndarray, std: np.ndarray, hist: np.ndarray, total: bool,
     mass: np.ndarray, mu: np.ndarray, var_out: np.ndarray, last: np.ndarray, threads: int,
 ) -> None:  # fmt: skip
     """Each centre's members' weighted moments, in place, for a batch.
@@ -52,7 +61,7 @@ def moments(
     Args:
         w: Mode weights `[B, N]` float64.
         x: Mode means `[B, N, D]` (float32 or float64).
-        log_std: Mode log stds `[B, N, D]`, the same dtype.
+        std: Mode stds `[B, N, D]`, the same dtype.
         hist: Assignments `[B, A, N]` int64 from `cover_and_assign`.
         total: Add the spread of the members' means around the centre to the variance.
         mass: Output `[B, M]` float64: each centre's mass under the final assignment.
@@ -63,7 +72,7 @@ def moments(
     """
     _threaded(
         lambda *a: _moments_batch(*a[:4], total, *a[4:]),
-        threads, w, x, log_std, hist, mass, mu, var_out, last,
+        threads, w, x, std, hist, mass, mu, var_out, last,
     )  # fmt: skip
 
 
@@ -82,11 +91,15 @@ def _threaded(kernel, threads: int, *arrays: np.ndarray) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def _cover_assign_batch(w, mass, points, picks, hist):
+def _cover_assign_batch(w, mass, x, cols, scale, picks, hist):
+    points = np.empty((x.shape[1], len(cols)))
     for e in range(w.shape[0]):
-        start, nbr = _neighbours(points[e])
-        _cover(w[e], mass[e], points[e], start, nbr, picks[e])
-        _assign(w[e], points[e], picks[e], hist[e])
+        for j in range(x.shape[1]):
+            for d in range(len(cols)):
+                points[j, d] = np.float64(x[e, j, cols[d]]) * scale[d]
+        start, nbr = _neighbours(points)
+        _cover(w[e], mass[e], points, start, nbr, picks[e])
+        _assign(w[e], points, picks[e], hist[e])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -94,35 +107,38 @@ def _neighbours(pts):
     """CSR neighbour lists `(start [N + 1], nbr)` of points `[N, F]`: j is in i's list when
     |p_i - p_j|^2 <= 1, i itself included."""
     n, f = pts.shape
-    axis, widest = 0, -1.0
+    spread = np.empty(f)
     for d in range(f):
-        lo, hi = pts[:, d].min(), pts[:, d].max()
-        if hi - lo > widest:
-            axis, widest = d, hi - lo
+        spread[d] = pts[:, d].max() - pts[:, d].min()
+    by_spread = np.argsort(spread)
+    axis, other = by_spread[-1], by_spread[max(f - 2, 0)]
     order = np.argsort(pts[:, axis])
-    key = pts[order, axis]
-    # Pairs within 1 on the sort axis bound the pairs within 1 overall.
-    cap, end = 0, 0
+    ordered = np.empty((n, f))  # the points in sweep order, contiguous
     for a in range(n):
-        end = max(end, a + 1)
-        while end < n and key[end] - key[a] <= 1.0:
-            end += 1
-        cap += end - a - 1
+        ordered[a] = pts[order[a]]
+    # Pairs within 1 on the sort axis (a window of the sorted modes) bound the pairs within 1.
+    cap, stop = 0, 0
+    for a in range(n):
+        stop = max(stop, a + 1)
+        while stop < n and ordered[stop, axis] - ordered[a, axis] <= 1.0:
+            stop += 1
+        cap += stop - a - 1
     first = np.empty(cap, np.int64)
     second = np.empty(cap, np.int64)
     count = np.ones(n, np.int64)  # itself
     pairs = 0
     for a in range(n):
-        i = order[a]
         for b in range(a + 1, n):
-            if key[b] - key[a] > 1.0:
+            if ordered[b, axis] - ordered[a, axis] > 1.0:
                 break
-            j = order[b]
+            if abs(ordered[b, other] - ordered[a, other]) > 1.0:
+                continue  # so is the whole distance
             d2 = 0.0
             for d in range(f):
-                t = pts[i, d] - pts[j, d]
+                t = ordered[a, d] - ordered[b, d]
                 d2 += t * t
             if d2 <= 1.0:
+                i, j = order[a], order[b]
                 first[pairs], second[pairs] = i, j
                 pairs += 1
                 count[i] += 1
@@ -189,11 +205,14 @@ def _assign(w, pts, picks, hist):
     """`hist [A, N]`: A nearest-centre assignments, the centres moved between them."""
     num_assign, n = hist.shape
     m, f = picks.shape[0], pts.shape[1]
+    by_axis = pts.T.copy()  # [F, N]: the distance loops run over modes, vectorised
     centre = np.empty((m, f))
     for c in range(m):
         centre[c] = pts[picks[c]]
     acc = np.empty((m, f))
     mass = np.empty(m)
+    d2 = np.empty(n)
+    best_d2 = np.empty(n)
     for k in range(num_assign):
         if k:
             acc[:] = 0.0
@@ -207,26 +226,33 @@ def _assign(w, pts, picks, hist):
                 if mass[c] > 0:  # an empty centre stays where it is
                     for d in range(f):
                         centre[c, d] = acc[c, d] / mass[c]
-        for j in range(n):
-            best, best_d2 = 0, np.inf
-            for c in range(m):
-                d2 = 0.0
-                for d in range(f):
-                    t = pts[j, d] - centre[c, d]
-                    d2 += t * t
-                if d2 < best_d2:
-                    best, best_d2 = c, d2
-            hist[k, j] = best
+        best_d2[:] = np.inf
+        for c in range(m):
+            d2[:] = 0.0
+            for d in range(f):  # (summed over d in order, as everywhere)
+                for j in range(n):
+                    t = by_axis[d, j] - centre[c, d]
+                    d2[j] += t * t
+            for j in range(n):
+                if d2[j] < best_d2[j]:  # ties to the lower centre
+                    best_d2[j] = d2[j]
+                    hist[k, j] = c
+        if k and (hist[k] == hist[k - 1]).all():
+            # Converged: the same members give the same centres, so every later assignment
+            # is this one.
+            for later in range(k + 1, num_assign):
+                hist[later] = hist[k]
+            break
 
 
 @numba.njit(cache=True, nogil=True)
-def _moments_batch(w, x, log_std, hist, total, mass, mu, var_out, last):
+def _moments_batch(w, x, std, hist, total, mass, mu, var_out, last):
     for e in range(w.shape[0]):
-        _moments(w[e], x[e], log_std[e], hist[e], total, mass[e], mu[e], var_out[e], last[e])
+        _moments(w[e], x[e], std[e], hist[e], total, mass[e], mu[e], var_out[e], last[e])
 
 
 @numba.njit(cache=True, nogil=True)
-def _moments(w, x, log_std, hist, total, mass, mu, var_out, last):
+def _moments(w, x, std, hist, total, mass, mu, var_out, last):
     num_assign, n = hist.shape
     m, dim = mu.shape
     masses = np.zeros((num_assign, m))
@@ -252,8 +278,8 @@ def _moments(w, x, log_std, hist, total, mass, mu, var_out, last):
             for d in range(dim):
                 xj = np.float64(x[j, d])
                 mu[c, d] += w[j] * xj
-                # exp in the input's precision (float32: 2x as fast, 1 ulp)
-                var_out[c, d] += w[j] * np.float64(np.exp(log_std[j, d] + log_std[j, d]))
+                s_jd = np.float64(std[j, d])
+                var_out[c, d] += w[j] * s_jd * s_jd
                 if total:
                     square[c, d] += w[j] * xj * xj
     for c in range(m):
