@@ -264,9 +264,9 @@ def _by_chunks(fn, total: int, size: int) -> tuple[torch.Tensor, ...]:
 
 
 def _quantized(w: torch.Tensor) -> torch.Tensor:
-    # Masses as integer multiples of 2^-23: every greedy score is then an exact integer (all sums
-    # stay below 2^24), so equal neighbourhood masses tie exactly and the lowest index wins,
-    # whatever the summation order, device or backend.
+    # Masses as integer multiples of 2^-23: every greedy score is then an exact integer (in
+    # float64 on torch, int64 on numba), so equal neighbourhood masses tie exactly and the
+    # lowest index wins, whatever the summation order, device or backend.
     return torch.round(w * _MASS_QUANTA)
 
 
