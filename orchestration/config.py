@@ -250,6 +250,25 @@ class PrepareConfig(Config):
     output: str = "runs/data/${data.name}"
 
 
+@dataclass
+class ExportSettings:
+    """`python -m orchestration.export`: which models of the run, checked and timed how."""
+
+    models: list[str] = field(default_factory=list)  # names as in results.csv (teacher#0,
+    # baseline#0, ...); empty: the main student
+    tolerance: float = 1e-4  # largest abs gap of an export's outputs to the eager model's
+    batch_sizes: list[int] = field(default_factory=lambda: [1, 32])  # latency batch sizes
+    warmup: int = 10  # untimed calls before each latency measurement
+    repeats: int = 50  # timed calls; the table shows their median
+
+
+@dataclass
+class ExportConfig(Config):
+    """`python -m orchestration.export`: the run's config (to find its models) plus `export`."""
+
+    export: ExportSettings = field(default_factory=ExportSettings)
+
+
 # Whole-run presets (`preset=tiny`), applied after the groups above; explicit overrides still win.
 RUN_PRESETS: dict[str, dict[str, Any]] = {
     "none": {},
@@ -307,6 +326,7 @@ def _register() -> None:
     cs = ConfigStore.instance()
     cs.store(name="config", node=Config)
     cs.store(name="prepare", node=PrepareConfig)
+    cs.store(name="export", node=ExportConfig)
     for name, node in DATA_PRESETS.items():
         cs.store(group="data", name=name, node=node)
     for name, node in PRESETS.items():
@@ -380,6 +400,8 @@ def validate(cfg: Config) -> Config:
     )
     _check(d.map_spacing > 0, "data.map_spacing", f"must be > 0, got {d.map_spacing}")
     _check_pipeline(cfg)
+    if isinstance(cfg, ExportConfig):
+        _check_export(cfg.export)
     return cfg
 
 
@@ -496,6 +518,17 @@ def _check_study(cfg: Config) -> None:
             "scaling.mappings",
             f"{text!r}: N_S={n_s} < eval.num_modes={cfg.eval.num_modes}",
         )
+
+
+def _check_export(x: ExportSettings) -> None:
+    _check(x.tolerance >= 0, "export.tolerance", f"must be >= 0, got {x.tolerance}")
+    _check(
+        bool(x.batch_sizes) and all(b >= 1 for b in x.batch_sizes),
+        "export.batch_sizes",
+        f"must be >= 1 (at least one), got {x.batch_sizes}",
+    )
+    _check(x.warmup >= 0, "export.warmup", f"must be >= 0, got {x.warmup}")
+    _check(x.repeats >= 1, "export.repeats", f"must be >= 1, got {x.repeats}")
 
 
 def load(overrides: list[str] | tuple[str, ...] = (), config_name: str = "config") -> Config:

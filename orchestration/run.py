@@ -36,7 +36,7 @@ from orchestration.evaluate import check_split, evaluate
 from orchestration.prepare import prepare, summary
 from orchestration.report import Results
 from orchestration.student import build_all, train_students
-from orchestration.study import group_of, readings, students
+from orchestration.study import group_of, main_student, readings, students
 from orchestration.teachers import train_teachers
 from orchestration.tracking import Tracker, resolve_uri
 from orchestration.trainers import Trained
@@ -53,6 +53,17 @@ _PASSED_ENV = (
 def data_dir(cfg: Config) -> str:
     """The prepared-data cache of this data config: `<output>/data/<name>-<fingerprint>`."""
     return f"{cfg.output.rstrip('/')}/data/{cfg.data.name}-{fingerprint(cfg.data)}"
+
+
+def results_dir(cfg: Config) -> Path:
+    """Where a local run copies its results: `<output>/results` for val, else `results-<split>`."""
+    split = cfg.eval.split
+    return Path(cfg.output) / ("results" if split == "val" else f"results-{split}")
+
+
+def pipeline_name(cfg: Config) -> str:
+    """The MLflow parent run's name: K and the hash of the whole config."""
+    return f"pipeline-K={cfg.K}-{fingerprint(to_dict(cfg))}"
 
 
 def _start_ray(cfg: Config) -> None:
@@ -101,8 +112,8 @@ def _publish(
     report.plot_tau(results, folder / "tau.png", cfg.ensemble.tau, cfg.eval.tau, cfg.K)
     (folder / "config.yaml").write_text(OmegaConf.to_yaml(to_dict(cfg)))
     tracker.log_artifacts(tracker.parent, str(folder))
-    if "://" not in cfg.output:  # results/ for val; results-<split>/ for another split
-        out = Path(cfg.output) / ("results" if split == "val" else f"results-{split}")
+    if "://" not in cfg.output:
+        out = results_dir(cfg)
         out.mkdir(parents=True, exist_ok=True)
         for f in folder.iterdir():
             (out / f.name).write_bytes(f.read_bytes())
@@ -154,13 +165,12 @@ def run(cfg: Config) -> dict[str, Any]:
     check_split(manifest, cfg.eval.split)
     _start_ray(cfg)
     uri = resolve_uri(cfg.mlflow.tracking_uri, cfg.output)
-    pipeline = fingerprint(to_dict(cfg))
     tracker = Tracker(
         uri,
         cfg.mlflow.experiment,
-        f"pipeline-K={cfg.K}-{pipeline}",
+        pipeline_name(cfg),
         to_dict(cfg),
-        {"K": str(cfg.K), "pipeline": pipeline},
+        {"K": str(cfg.K), "pipeline": fingerprint(to_dict(cfg))},
     )
     try:
         with _stage("2/5 teachers"):
@@ -175,13 +185,12 @@ def run(cfg: Config) -> dict[str, Any]:
             trained = {t.name: t for t in (*teachers, *baselines, *pupils)}
             with tempfile.TemporaryDirectory() as tmp:
                 folder = Path(tmp)
-                main_student = f"student-K={max(cfg.from_sizes())}#0"
                 if cfg.eval.figures:
                     qualitative.draw(
                         cfg,
                         manifest["splits"]["val"],
                         [t.checkpoint for t in teachers],
-                        trained[main_student].checkpoint,
+                        trained[main_student(cfg)].checkpoint,
                         folder / "scenes.png",
                     )
                 table = _publish(cfg, tracker, results, trained, folder)

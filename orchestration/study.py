@@ -33,6 +33,11 @@ def group_of(name: str) -> str:
     return name.split("#")[0]
 
 
+def main_student(cfg: Config) -> str:
+    """The student the run is for: distilled from the largest of `distill.from_sizes`, seed 0."""
+    return f"student-K={max(cfg.from_sizes())}#0"
+
+
 @dataclass(frozen=True)
 class StudentPlan:
     """One student to distill: from which teachers, with which targets, loss and architecture."""
