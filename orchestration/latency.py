@@ -85,19 +85,21 @@ def measure(
     return out
 
 
-def markdown(timings: Sequence[Timing]) -> str:
-    """One row per model, runtime and thread count; one column per batch size."""
+def markdown(timings: Sequence[Timing], reference: str = "eager") -> str:
+    """One row per model, runtime and thread count; one column per batch size, each cell the
+    ms and, for other runtimes, its ratio to `reference` (same model, threads and batch)."""
     sizes = sorted({t.batch for t in timings})
-    rows: dict[tuple[str, float, str, int], dict[int, float]] = {}
-    for t in timings:
-        rows.setdefault((t.model, t.rel_flops, t.runtime, t.threads), {})[t.batch] = t.ms
+    ms = {(t.model, t.runtime, t.threads, t.batch): t.ms for t in timings}
+    rows = dict.fromkeys((t.model, t.rel_flops, t.runtime, t.threads) for t in timings)
     head = ["model", "rel-FLOPs", "runtime", "threads", *(f"batch {b} [ms]" for b in sizes)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for (model, flops, runtime, threads), ms in rows.items():
-        cells = [f"{ms[b]:.3f}" if b in ms else "" for b in sizes]
-        lines.append(
-            f"| {model} | {flops:.3f} | {runtime} | {threads} | " + " | ".join(cells) + " |"
-        )
+    for model, flops, runtime, threads in rows:
+        cells = []
+        for b in sizes:
+            got, ref = ms.get((model, runtime, threads, b)), ms.get((model, reference, threads, b))
+            ratio = f" ({got / ref:.2f}×)" if got and ref and runtime != reference else ""
+            cells.append("" if got is None else f"{got:.3f}{ratio}")
+        lines.append(f"| {model} | {flops:.3f} | {runtime} | {threads} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
 

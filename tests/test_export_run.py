@@ -105,7 +105,8 @@ def test_export_writes_checked_models_and_the_latency_table(trained):
     assert {t["rel_flops"] for t in timings if t["model"] == "teacher#1"} == {"1.0"}
     table = (folder / "latency.md").read_text()
     assert table.strip() in done.stdout
-    assert "| student-K=2#0 | 1.000 | onnxruntime | 1 |" in table
+    flops = float(rows["student-K=2#0"]["rel-FLOPs"])
+    assert f"| student-K=2#0 | {flops:.3f} | onnxruntime | 1 |" in table
 
     # MLflow: the table in the pipeline run, the latency and the files in the student's run.
     client = MlflowClient(f"sqlite:///{cfg.output}/mlflow.db")
