@@ -26,6 +26,8 @@ from scenes.schema import SceneSizes
 
 DATASETS = ("synthetic", "av2", "womd", "eth_ucy")
 ENSEMBLE_METHODS = ("aggregate", "endpoint_nms", "top")
+REFINES = ("kmeans", "em", "none")  # models.aggregate.REFINE
+VARIANCES = ("members", "total")  # models.aggregate.VARIANCE
 DISTILL_FORMS = ("mean", "sampled", "one_to_one")
 ETH_UCY_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 
@@ -46,7 +48,7 @@ class DataConfig:
     max_targets: int = 8  # target agents per scenario
     shard_size: int = 4096  # examples per Parquet shard
     # synthetic only
-    num_scenes: int = 600  # the default run: K=4 CPU teachers in under 10 minutes on 2 cores
+    num_scenes: int = 2000  # the default run: K=4 CPU teachers in under 10 minutes on 2 cores
     val_fraction: float = 0.1
     seed: int = 0
     # real datasets only
@@ -72,7 +74,9 @@ class DataConfig:
 # Datasets without lights (av2, eth_ucy) or a map (eth_ucy) keep one all-invalid slot: Parquet
 # cannot round-trip zero-size tensor columns (pyarrow rejects them on read).
 DATA_PRESETS: dict[str, DataConfig] = {
-    "synthetic": DataConfig(),
+    # The nearest 16 agents and 64 polylines: as good a teacher as 32 / 96 after the same
+    # 800 steps (val minADE 2.13 vs 2.17 m), at 1.45x the examples/s (benchmarks/bench_learning).
+    "synthetic": DataConfig(max_agents=16, max_polylines=64),
     "womd": DataConfig(name="womd", max_targets=8, max_lights=16),
     "av2": DataConfig(name="av2", history_steps=50, future_steps=60, max_lights=1),
     "eth_ucy": DataConfig(
@@ -95,7 +99,8 @@ class TrainConfig:
 
     epochs: int = 3
     batch_size: int = 64
-    lr: float = 1e-3  # the paper's 2e-4 is for 1M steps at batch 256; tiny runs need more
+    lr: float = 4e-3  # chosen on val by a learning-curve sweep (README); the paper's 2e-4 is
+    # for 1M steps at batch 256
     warmup_steps: int = 100  # linear warm-up, then linear decay to 0
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -109,6 +114,19 @@ class TrainConfig:
     inject_failure_epoch: int = -1  # tests of fault tolerance: teacher 0's worker dies once here
 
 
+@dataclass(frozen=True)
+class Reduction:
+    """How a mixture of many modes becomes one of fewer (`orchestration.ensemble.reduce_modes`):
+    the ensemble stage's targets, every scored model above `eval.num_modes` and every ensemble
+    reading use one."""
+
+    method: str = "aggregate"  # aggregate (MultiPath++), endpoint_nms, top; all (eval: none)
+    threshold: float = 2.0  # aggregation neighbour distance [m]
+    iterations: int = 8  # refinement iterations
+    refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
+    variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
+
+
 @dataclass
 class EnsembleConfig:
     """Stage 3: tempered, weighted teacher mixture aggregated to M_T modes (Ray Data)."""
@@ -118,11 +136,17 @@ class EnsembleConfig:
     num_modes: int = 6  # M_T
     method: str = "aggregate"  # aggregate (MultiPath++), endpoint_nms, top
     threshold: float = 2.0  # aggregation neighbour distance [m]
-    iterations: int = 8  # EM refinement iterations
+    iterations: int = 8  # refinement iterations
+    refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
+    variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
     actors: int = 2  # Ray Data actor pool size
     cpus_per_actor: float = 0.5  # fractional on small machines
     gpus_per_actor: float = 0.0
     batch_size: int = 128
+
+    def reduction(self) -> Reduction:
+        """The aggregation settings of this section."""
+        return Reduction(self.method, self.threshold, self.iterations, self.refine, self.variance)
 
 
 @dataclass
@@ -168,6 +192,8 @@ class ScalingConfig:
     mappings: list[str] = field(default_factory=list)  # "M_T/N_S" (learned) or "M_T/N_S/1:1"
     thresholds: list[float] = field(default_factory=list)  # ensemble-K aggregated with each
     iterations: list[int] = field(default_factory=list)  # ensemble-K refined this many times
+    refines: list[str] = field(default_factory=list)  # ensemble-K refined each way
+    variances: list[str] = field(default_factory=list)  # ensemble-K with each k-means variance
     scenes: list[str] = field(default_factory=lambda: list(ETH_UCY_SCENES))  # held out in turn
     # by `python -m orchestration.loo`
 
@@ -448,6 +474,12 @@ def _check_pipeline(cfg: Config) -> None:
     )
     _check(e.threshold > 0, "ensemble.threshold", f"must be > 0, got {e.threshold}")
     _check(e.iterations >= 0, "ensemble.iterations", f"must be >= 0, got {e.iterations}")
+    for key, value, allowed in (("refine", e.refine, REFINES), ("variance", e.variance, VARIANCES)):
+        _check(
+            value in allowed,
+            f"ensemble.{key}",
+            f"must be one of {', '.join(allowed)}, got {value!r}",
+        )
     for sec, name in ((e, "ensemble"), (ev, "eval")):
         _check(sec.actors >= 1, f"{name}.actors", f"must be >= 1, got {sec.actors}")
         _check(
@@ -511,6 +543,15 @@ def _check_study(cfg: Config) -> None:
         "scaling.iterations",
         f"must be >= 0, got {sc.iterations}",
     )
+    for key, values, allowed in (
+        ("refines", sc.refines, REFINES),
+        ("variances", sc.variances, VARIANCES),
+    ):
+        _check(
+            set(values) <= set(allowed),
+            f"scaling.{key}",
+            f"must be among {', '.join(allowed)}, got {values}",
+        )
     for text in sc.mappings:
         m_t, n_s, one = parse_mapping(text)
         _check(m_t <= n_all, "scaling.mappings", f"{text!r}: M_T={m_t} > K*N_T={n_all}")

@@ -22,7 +22,7 @@ from models.ensemble import Ensemble
 from models.mixture import TrajectoryMixture
 from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
-from orchestration.config import EnsembleConfig, fingerprint
+from orchestration.config import EnsembleConfig, Reduction, fingerprint
 from orchestration.fanout import map_split
 from orchestration.trainers import Trained
 from orchestration.training import TARGET_KEYS, TEACHER_KEYS
@@ -32,19 +32,25 @@ from scenes.shards import collate, filesystem, read_json, write_json
 _NOT_RESULT = ("actors", "cpus_per_actor", "gpus_per_actor", "batch_size")
 
 
-def reduce_modes(
-    mixture: TrajectoryMixture, num_modes: int, method: str, threshold: float, iterations: int
-) -> TrajectoryMixture:
-    """N modes -> `num_modes` by `method`: aggregate (the paper's NMS), endpoint_nms, or top.
+def reduce_modes(mixture: TrajectoryMixture, num_modes: int, how: Reduction) -> TrajectoryMixture:
+    """N modes -> `num_modes` by `how.method`: aggregate (the paper's NMS, refined by
+    `how.refine`), endpoint_nms, or top.
 
     A mixture with at most `num_modes` modes (constant velocity's one) comes back as it is.
     """
     if mixture.num_modes <= num_modes:
         return mixture
-    if method == "aggregate":
-        return aggregate(mixture, num_modes, threshold=threshold, iterations=iterations)
-    if method == "endpoint_nms":
-        return endpoint_nms(mixture, num_modes, threshold=threshold)
+    if how.method == "aggregate":
+        return aggregate(
+            mixture,
+            num_modes,
+            threshold=how.threshold,
+            iterations=how.iterations,
+            refine=how.refine,
+            variance=how.variance,
+        )
+    if how.method == "endpoint_nms":
+        return endpoint_nms(mixture, num_modes, threshold=how.threshold)
     return mixture.top(num_modes)
 
 
@@ -70,7 +76,7 @@ class EnsembleActor:
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         inputs = {k: v.to(self.device) for k, v in collate(batch).items() if k in INPUT_KEYS}
         c = self.cfg
-        mix = reduce_modes(self.ensemble(inputs), c.num_modes, c.method, c.threshold, c.iterations)
+        mix = reduce_modes(self.ensemble(inputs), c.num_modes, c.reduction())
         for key, value in zip(TEACHER_KEYS, (mix.logits, mix.mean, mix.log_std), strict=True):
             batch[key] = value.float().cpu().numpy()
         return batch

@@ -25,7 +25,7 @@ from models.ensemble import Ensemble
 from models.flops import forward_flops
 from models.mixture import TrajectoryMixture
 from models.wayformer import INPUT_KEYS
-from orchestration.config import Config, ConfigError
+from orchestration.config import Config, ConfigError, Reduction
 from orchestration.ensemble import load_models, reduce_modes
 from orchestration.fanout import map_split
 from orchestration.study import Reading
@@ -51,9 +51,7 @@ class EvalSpec:
     models: dict[str, str]  # student and baseline name -> checkpoint
     readings: list[Reading]
     num_modes: int
-    method: str  # how single models with more modes are reduced (as the targets were)
-    threshold: float
-    iterations: int
+    reduction: Reduction  # how single models with more modes are reduced (as the targets were)
     best_of: int  # 0: off
     womd: WomdConfig | None  # None where the WOMD report does not apply (other step rates)
 
@@ -88,14 +86,14 @@ class EvalActor:
         single = {f"teacher#{i}": m for i, m in enumerate(members)}
         single.update({name: model(inputs) for name, model in self.models.items()})
         for name, full in single.items():
-            yield name, full, partial(_reduce, full, s.method, s.threshold, s.iterations)
+            yield name, full, partial(reduce_modes, full, how=s.reduction)
         tempered: dict[float, list[TrajectoryMixture]] = {}
         for r in s.readings:
             if r.tau not in tempered:
                 tempered[r.tau] = [m.with_temperature(r.tau) for m in members]
             full = TrajectoryMixture.combine([tempered[r.tau][i] for i in r.members])
-            reduce = partial(_reduce, full, r.method, r.threshold, r.iterations)
-            yield r.name, full, None if r.method == "all" else reduce
+            reduce = partial(reduce_modes, full, how=r.reduction)
+            yield r.name, full, None if r.reduction.method == "all" else reduce
 
     @torch.no_grad()
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -155,12 +153,6 @@ class EvalActor:
         return acc.state()
 
 
-def _reduce(
-    full: TrajectoryMixture, method: str, threshold: float, iterations: int, num_modes: int
-) -> TrajectoryMixture:
-    return reduce_modes(full, num_modes, method, threshold, iterations)
-
-
 def check_split(manifest: dict[str, Any], split: str) -> None:
     """Raises ConfigError (naming `eval.split`) unless `split` was prepared with examples."""
     splits = manifest["splits"]
@@ -200,9 +192,7 @@ def evaluate(
         models={m.name: m.checkpoint for m in models},
         readings=readings,
         num_modes=ev.num_modes,
-        method=e.method,
-        threshold=e.threshold,
-        iterations=e.iterations,
+        reduction=e.reduction(),
         best_of=ev.best_of,
         womd=womd_config(cfg.data.dt),
     )

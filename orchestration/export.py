@@ -192,7 +192,7 @@ def min_ade_scorer(cfg: Config) -> Callable[[Outputs, Mapping[str, torch.Tensor]
 
     def score(outputs: Outputs, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         full = TrajectoryMixture(*outputs)
-        scored = reduce_modes(full, cfg.eval.num_modes, e.method, e.threshold, e.iterations)
+        scored = reduce_modes(full, cfg.eval.num_modes, e.reduction())
         return min_ade(scored.mean, batch["fut_xy"], batch["fut_valid"])
 
     return score

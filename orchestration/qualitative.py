@@ -58,7 +58,7 @@ def draw(cfg: Config, split: dict[str, Any], teachers: list[str], student: str, 
     }
     fig, axes = plt.subplots(len(rows), 3, figsize=(12, 4 * len(rows)), squeeze=False)
     for j, (title, full) in enumerate(columns.items()):
-        shown = reduce_modes(full, ev.num_modes, e.method, e.threshold, e.iterations)
+        shown = reduce_modes(full, ev.num_modes, e.reduction())
         xy, probs = shown.mean.numpy(), shown.probs().numpy()
         for i in range(len(rows)):
             ax = axes[i, j]

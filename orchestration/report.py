@@ -61,9 +61,17 @@ SECTIONS = (
         lambda g: g.startswith("student-MT="),
     ),
     (
-        "Aggregation of the K ensemble: threshold, iterations, top-M and all K*N modes",
+        "Aggregation of the K ensemble: threshold, iterations, refinement, variance, top-M and "
+        "all K*N modes",
         lambda g: g.startswith(
-            ("ensemble-thr=", "ensemble-iters=", "ensemble-top", "ensemble-all")
+            (
+                "ensemble-thr=",
+                "ensemble-iters=",
+                "ensemble-refine=",
+                "ensemble-var=",
+                "ensemble-top",
+                "ensemble-all",
+            )
         ),
     ),
 )

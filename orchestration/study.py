@@ -10,8 +10,11 @@ spread over its replicas is the noise every gain is read against. Groups:
     baseline             the student's architecture trained on the ground truth only
     student-K=k          distilled from the first k teachers (k = 1: self-distillation)
     student-tau=t, student-wvar=w, student-MT=m-NS=n[-1:1]   ablation students (from all K)
-    ensemble-tau=t, ensemble-thr=d, ensemble-iters=i, ensemble-top, ensemble-all
+    ensemble-tau=t, ensemble-thr=d, ensemble-iters=i, ensemble-refine=r, ensemble-var=v,
+    ensemble-top, ensemble-all
                          the K ensemble read another way (eval only)
+    constant-velocity, cv-fan, cv-fan-N, anchors
+                         the physics baselines (orchestration/physics.py), fitted on train
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from orchestration.config import (
     Config,
     DistillConfig,
     EnsembleConfig,
+    Reduction,
     parse_mapping,
 )
 
@@ -58,9 +62,7 @@ class Reading:
     name: str
     members: tuple[int, ...]  # teacher indices
     tau: float
-    method: str  # aggregate, endpoint_nms, top, or all (every K*N mode scored)
-    threshold: float
-    iterations: int
+    reduction: Reduction  # method "all": every K*N mode scored, nothing reduced
     sweep: str = ""
 
 
@@ -140,20 +142,24 @@ def students(cfg: Config) -> list[StudentPlan]:
 def readings(cfg: Config) -> list[Reading]:
     """Every ensemble size over its subsets, and the full ensemble read the ablations' ways."""
     e, ev, sc = cfg.ensemble, cfg.eval, cfg.scaling
+    how = e.reduction()
     out = [
-        Reading(f"ensemble-K={k}#{r}", members, ev.tau, e.method, e.threshold, e.iterations)
+        Reading(f"ensemble-K={k}#{r}", members, ev.tau, how)
         for k in cfg.eval_sizes()
         for r, members in enumerate(subsets(cfg.K, k, sc.subsets, cfg.seed))
     ]
-    full = tuple(range(cfg.K))
-    base = Reading("", full, ev.tau, e.method, e.threshold, e.iterations)
-    variants = [(f"ensemble-tau={t:g}#0", {"tau": t}, "tau") for t in sc.taus]
-    variants += [(f"ensemble-thr={t:g}#0", {"threshold": t}, "aggregation") for t in sc.thresholds]
-    variants += [(f"ensemble-iters={i}#0", {"iterations": i}, "aggregation") for i in sc.iterations]
-    if sc.thresholds or sc.iterations:
-        variants += [
-            ("ensemble-top#0", {"method": "top"}, "aggregation"),
-            ("ensemble-all#0", {"method": "all"}, "aggregation"),
-        ]
-    out += [replace(base, name=name, sweep=sweep, **change) for name, change, sweep in variants]
+    full = Reading("", tuple(range(cfg.K)), ev.tau, how)
+    out += [replace(full, name=f"ensemble-tau={t:g}#0", tau=t, sweep="tau") for t in sc.taus]
+    aggregation = [(f"thr={t:g}", {"threshold": t}) for t in sc.thresholds]
+    aggregation += [(f"iters={i}", {"iterations": i}) for i in sc.iterations]
+    aggregation += [(f"refine={r}", {"refine": r}) for r in sc.refines]
+    aggregation += [(f"var={v}", {"variance": v}) for v in sc.variances]
+    if aggregation:
+        aggregation += [("top", {"method": "top"}), ("all", {"method": "all"})]
+    out += [
+        replace(
+            full, name=f"ensemble-{name}#0", reduction=replace(how, **change), sweep="aggregation"
+        )
+        for name, change in aggregation
+    ]
     return out

@@ -66,6 +66,10 @@ def test_every_model_preset_is_valid(name):
         ("scaling.mappings=[6/4]", "scaling.mappings"),  # fewer modes than eval reads
         ("scaling.thresholds=[0]", "scaling.thresholds"),
         ("scaling.iterations=[-1]", "scaling.iterations"),
+        ("scaling.refines=[hard]", "scaling.refines"),
+        ("ensemble.refine=soft", "ensemble.refine"),
+        ("ensemble.variance=both", "ensemble.variance"),
+        ("train.warmup_steps=-1", "train.warmup_steps"),
         ("eval.best_of=-1", "eval.best_of"),
         ("eval.split=a/b", "eval.split"),
     ],

@@ -7,7 +7,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
-from helpers_models import SIZES, random_batch
+from helpers_models import SIZES, random_batch, stats
 
 from models.presets import get_preset
 from models.wayformer import INPUT_KEYS, Wayformer
@@ -30,7 +30,7 @@ SIZE = SIZES["full"]
 
 def model(num_modes: int = 6, seed: int = 0) -> Wayformer:
     torch.manual_seed(seed)
-    return Wayformer(replace(get_preset("tiny"), num_modes=num_modes), SIZE).eval()
+    return Wayformer(replace(get_preset("tiny"), num_modes=num_modes), SIZE, stats(SIZE)).eval()
 
 
 def batches(*sizes: int):
@@ -74,7 +74,7 @@ class Drifting(Wayformer):
 
 def test_an_export_that_drifts_from_the_eager_model_fails_the_gap_check(tmp_path):
     torch.manual_seed(0)
-    m = Drifting(get_preset("tiny"), SIZE).eval()
+    m = Drifting(get_preset("tiny"), SIZE, stats(SIZE)).eval()
     with pytest.raises(ExportError) as err:
         export_checked("drift#0", m, batches(8, 8), tmp_path, 1e-4, min_ade_scorer(load()), 0.0)
     message = str(err.value)
@@ -95,7 +95,7 @@ class Branching(Wayformer):
 
 def test_a_branch_on_tensor_values_fails_the_capture_with_one_line(tmp_path):
     torch.manual_seed(0)
-    m = Branching(get_preset("tiny"), SIZE).eval()
+    m = Branching(get_preset("tiny"), SIZE, stats(SIZE)).eval()
     with pytest.raises(ExportError) as err:
         export_checked("branch#0", m, batches(8), tmp_path, 1e-4, min_ade_scorer(load()), 0.0)
     message = str(err.value)
@@ -114,9 +114,7 @@ def test_the_min_ade_of_an_export_is_scored_as_evaluate_scores(tmp_path, num_mod
         models={"m": str(tmp_path / "ckpt")},
         readings=[],
         num_modes=cfg.eval.num_modes,
-        method=cfg.ensemble.method,
-        threshold=cfg.ensemble.threshold,
-        iterations=cfg.ensemble.iterations,
+        reduction=cfg.ensemble.reduction(),
         best_of=0,
         womd=None,
     )

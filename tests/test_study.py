@@ -44,6 +44,8 @@ def test_study_plan_covers_every_sweep():
             "scaling.mappings=[6/6,6/6/1:1,16/6,16/16/1:1]",
             "scaling.thresholds=[1,3]",
             "scaling.iterations=[0]",
+            "scaling.refines=[em,none]",
+            "scaling.variances=[total]",
         ]
     )
     plans = {p.name: p for p in students(cfg)}
@@ -65,8 +67,15 @@ def test_study_plan_covers_every_sweep():
     assert [n for n in reads if n.startswith("ensemble-K=8")] == ["ensemble-K=8#0"]
     assert len([n for n in reads if n.startswith("ensemble-K=2#")]) == 3
     assert reads["ensemble-tau=16#0"].tau == 16 and reads["ensemble-tau=1#0"].tau == 1
-    assert reads["ensemble-thr=3#0"].threshold == 3 and reads["ensemble-iters=0#0"].iterations == 0
-    assert reads["ensemble-all#0"].method == "all" and reads["ensemble-top#0"].method == "top"
+    how = {name: r.reduction for name, r in reads.items()}
+    assert how["ensemble-thr=3#0"].threshold == 3 and how["ensemble-iters=0#0"].iterations == 0
+    assert how["ensemble-all#0"].method == "all" and how["ensemble-top#0"].method == "top"
+    assert (
+        how["ensemble-refine=em#0"].refine == "em"
+        and how["ensemble-refine=none#0"].refine == "none"
+    )
+    assert how["ensemble-var=total#0"].variance == "total"
+    assert how["ensemble-K=8#0"] == cfg.ensemble.reduction()  # k-means by default
     assert all(len(r.members) == 8 for n, r in reads.items() if not n.startswith("ensemble-K="))
 
 
