@@ -181,6 +181,7 @@ class MlflowConfig:
 class RayConfig:
     address: str = ""  # empty: $RAY_ADDRESS (a cluster), else a new local instance
     num_cpus: int = 0  # a new local instance's CPUs; 0: all of this machine's
+    verbose: bool = False  # Ray's and its workers' logs on the console (else in Ray's log folder)
 
 
 @dataclass

@@ -18,7 +18,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from orchestration import prepare_ray
+from orchestration import cluster, prepare_ray
 from orchestration.cli import main
 from orchestration.config import Config, fingerprint
 from scenes import synthetic
@@ -37,7 +37,7 @@ def _clear(folder: str) -> None:
 def _synthetic_split(cfg: Config, folder: str, scenes: range, desc: str) -> dict[str, Any]:
     d = cfg.data
     writer = ShardWriter(folder, d.shard_size)
-    bar = tqdm(total=len(scenes), desc=desc, unit="scene", leave=False)
+    bar = tqdm(total=len(scenes), desc=desc, unit="scene", leave=False, disable=None)  # tty only
     for start in range(scenes.start, scenes.stop, _CHUNK_SCENES):
         n = min(_CHUNK_SCENES, scenes.stop - start)
         writer.add(synthetic.generate(start, n, d.seed, d.sizes(), d.dt, d.max_targets))
@@ -87,6 +87,7 @@ def prepare(cfg: Config, out: str) -> dict[str, Any]:
     if source is None:
         written = _synthetic(cfg, out)
     else:
+        cluster.start(cfg.ray)
         try:
             written, extra["skipped"] = prepare_ray.run(source, cfg.data, out)
         except BaseException:

@@ -216,7 +216,7 @@ def run(
 ) -> tuple[dict[str, dict[str, Any]], list[dict[str, str]]]:
     """Reads the plan's files with Ray Data and writes shards under `out/<split>/`.
 
-    Starts a local Ray instance unless one is running (or RAY_ADDRESS names a cluster).
+    Ray must be running (`orchestration.cluster.start`).
 
     Returns:
         Per split `{files, scenes, examples, shards: [{path, rows}]}`, and the skipped
@@ -225,8 +225,6 @@ def run(
     Raises:
         DataError: with `data.on_error=raise`, the first bad scenario file.
     """
-    if not ray.is_initialized():
-        ray.init()
     if "://" not in out:  # workers may run in another directory
         out = os.path.abspath(out)
     cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
