@@ -32,6 +32,7 @@ from models.mixture import TrajectoryMixture
 from models.presets import WayformerConfig
 from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
+from orchestration.progress import Progress
 from orchestration.tracking import RunRef
 from scenes.schema import SceneSizes
 from scenes.shards import collate, iter_batches
@@ -57,6 +58,7 @@ class TrainJob:
         eval_modes: Modes the val minADE/minFDE read (aggregated down to).
         loss: The distillation loss (distill only).
         run: MLflow run to log per-epoch metrics into (rank 0).
+        progress: Where rank 0 reports steps, loss and val minADE for the live display.
         fail_marker: If set, the first attempt dies at `fail_epoch` and leaves this file.
         fail_epoch: See fail_marker.
     """
@@ -78,6 +80,7 @@ class TrainJob:
     train_paths: list[str] = field(default_factory=list)
     loss: LossConfig | None = None
     run: RunRef | None = None
+    progress: Progress = field(default_factory=Progress)
     fail_marker: str = ""
     fail_epoch: int = -1
 
@@ -159,6 +162,9 @@ def train_loop(config: dict[str, Any]) -> None:
         seconds = state.get("train_seconds", 0.0)
 
     rank = ray.train.get_context().get_world_rank()
+    job.progress.start(total_steps, job.epochs, start)
+    if rank == 0 and job.run is not None:
+        job.run.log_params({"train_steps": total_steps})
     for epoch in range(start, job.epochs):
         if job.fail_marker and epoch == job.fail_epoch and not os.path.exists(job.fail_marker):
             Path(job.fail_marker).write_text(f"worker died during epoch {epoch}\n")
@@ -176,6 +182,7 @@ def train_loop(config: dict[str, Any]) -> None:
             opt.step()
             schedule.step()
             total, steps = total + loss.item(), steps + 1
+            job.progress.step(epoch, steps, total / steps)
         seconds += time.perf_counter() - t0
         # train_seconds: time inside epochs, summed over attempts (the rest is Ray's overhead)
         metrics = {
@@ -188,6 +195,7 @@ def train_loop(config: dict[str, Any]) -> None:
             checkpoint = None
             if rank == 0:
                 metrics.update(_validate(model, job, device))
+                job.progress.epoch(epoch, metrics)
                 state = {
                     "optimizer": opt.state_dict(),
                     "schedule": schedule.state_dict(),
