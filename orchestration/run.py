@@ -3,7 +3,7 @@
     python -m orchestration.run K=20 [hydra overrides]
     ray job submit --working-dir . -- python -m orchestration.run K=20 data=womd data.root=s3://...
 
-Stages (shared/DESIGN.md), each keyed by the hash of what produced it, so a rerun recomputes
+Stages (docs/design.md), each keyed by the hash of what produced it, so a rerun recomputes
 nothing completed and `K=24` after `K=20` trains 4 teachers:
   1. prepare   raw scenarios -> example shards
   2. teachers  K Wayformers (and the student-sized GT baseline) in parallel, Ray Train
@@ -17,83 +17,108 @@ nothing completed and `K=24` after `K=20` trains 4 teachers:
 
 from __future__ import annotations
 
-import os
+import json
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import ray
 from omegaconf import OmegaConf
 
-from orchestration import qualitative, report
+from orchestration import cluster, qualitative, report
 from orchestration.cli import main
-from orchestration.config import Config, fingerprint, to_dict
+from orchestration.config import Config, ConfigError, fingerprint, to_dict
 from orchestration.evaluate import check_split, evaluate
 from orchestration.prepare import prepare, summary
+from orchestration.progress import Display
 from orchestration.report import Results
 from orchestration.student import build_all, train_students
-from orchestration.study import group_of, readings, students
+from orchestration.study import Reading, group_of, readings, students
 from orchestration.teachers import train_teachers
-from orchestration.tracking import Tracker, resolve_uri
-from orchestration.trainers import Trained
-from scenes.shards import read_json, write_json
+from orchestration.tracking import DataInput, Tracker, resolve_uri
+from orchestration.trainers import Trained, model_preset
+from scenes.shards import filesystem, read_json, write_json
 
-# Settings of ours and Ray's that the driver's environment hands on to every worker.
-_PASSED_ENV = (
-    "RAY_DATA_DISABLE_PROGRESS_BARS",
-    "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S",
-    "RAY_USAGE_STATS_ENABLED",
-)
+
+def _data_name(cfg: Config) -> str:
+    return f"{cfg.data.name}-{fingerprint(cfg.data)}"
 
 
 def data_dir(cfg: Config) -> str:
     """The prepared-data cache of this data config: `<output>/data/<name>-<fingerprint>`."""
-    return f"{cfg.output.rstrip('/')}/data/{cfg.data.name}-{fingerprint(cfg.data)}"
+    return f"{cfg.output.rstrip('/')}/data/{_data_name(cfg)}"
 
 
-def _start_ray(cfg: Config) -> None:
-    """Joins the cluster at `ray.address` / $RAY_ADDRESS, else starts a local instance."""
-    if ray.is_initialized():
+def check_output(output: str) -> None:
+    """Raises ConfigError (naming `output`) unless a URI output's storage answers; before Ray
+    starts, so that a wrong bucket or no network costs seconds, not a cluster."""
+    if "://" not in output:
         return
-    # torch threads spin while waiting; on shared cores that starves the other workers.
-    env = {
-        "OMP_WAIT_POLICY": "PASSIVE",
-        "RAY_DATA_DISABLE_PROGRESS_BARS": os.environ.get("RAY_DATA_DISABLE_PROGRESS_BARS", "0"),
-    }
-    address = cfg.ray.address or os.environ.get("RAY_ADDRESS")
-    if address:
-        ray.init(address=address, runtime_env={"env_vars": env})
-    else:
-        ray.init(
-            num_cpus=cfg.ray.num_cpus or None,
-            include_dashboard=False,
-            runtime_env={"env_vars": env},
-        )
+    try:
+        fs, path = filesystem(output)
+        fs.get_file_info(path)
+    except Exception as err:  # pyarrow raises OSError, ValueError or ArrowException subclasses
+        reason = " ".join(str(err).split())
+        raise ConfigError(f"output: cannot reach {output}: {reason}") from err
 
 
-def _publish(
-    cfg: Config, tracker: Tracker, results: Results, trained: dict[str, Trained], folder: Path
-) -> str:
-    """Logs metrics into every model's run and one run per ensemble group, then the artifacts
-    in `folder` (tables, csv, plots, figures, config) into the parent run and `<output>/results`.
+def _log_runs(
+    cfg: Config,
+    tracker: Tracker,
+    manifest: dict[str, Any],
+    results: Results,
+    trained: dict[str, Trained],
+) -> dict[str, str]:
+    """Logs the evaluation into every model's run (what it has not yet) and into one run per
+    ensemble group, found again by what it computed (its teachers, readings, evaluation
+    settings and data), so a later pipeline reading the same ensembles references their runs.
+
+    Returns:
+        Ensemble group -> its run id.
     """
     split = cfg.eval.split
     for name, metrics in results.items():
         if name in trained:
-            tracker.ref(trained[name].run_id).log_metrics(_clean(metrics, split))
-    sizes = {group_of(r.name): len(r.members) for r in readings(cfg)}
+            flops = {"rel-FLOPs": metrics["rel-FLOPs"]} if "rel-FLOPs" in metrics else {}
+            tracker.log_new(tracker.ref(trained[name].run_id), _clean(metrics, split), flops)
+    plan: dict[str, list[Reading]] = {}
+    for r in readings(cfg):
+        plan.setdefault(group_of(r.name), []).append(r)
+    teachers = [trained[f"teacher#{i}"] for i in range(cfg.K)]
+    data = DataInput.split(_data_name(cfg), split, manifest, "evaluation")
+    how = {
+        "eval": {k: v for k, v in asdict(cfg.eval).items() if k != "figures"},
+        "data": manifest["fingerprint"],
+    }
+    runs = {}
     for group, metrics in report.summarise(results).items():
-        if group not in sizes:
+        if group not in plan:
             continue
-        size = sizes[group]
-        ref = tracker.child(group, "ensemble", K=size, replicas=max(v[2] for v in metrics.values()))
-        ref.log_metrics(_clean({k: v[0] for k, v in metrics.items()}, split))
-        ref.log_metrics(_clean({f"sd/{k}": v[1] for k, v in metrics.items()}, split))
-        tracker.finish(ref)
+        members = sorted({i for r in plan[group] for i in r.members})
+        params = _group_params(cfg, plan[group], metrics["rel-FLOPs"][0])
+        tags = {
+            "K": params["K"],
+            "replicas": max(v[2] for v in metrics.values()),
+            "teacher_runs": ",".join(teachers[i].run_id for i in members),
+        }
+        subsets = [[teachers[i].key for i in r.members] for r in plan[group]]
+        settings = [{**asdict(r), "name": "", "members": []} for r in plan[group]]
+        what = {"subsets": subsets, "readings": settings, **how}
+        ref, created = tracker.run(group, "ensemble", fingerprint(what), params, tags)
+        if created:  # else a run with these very metrics exists
+            tracker.log_inputs(ref, [data])
+            ref.log_metrics(_clean({k: v[0] for k, v in metrics.items()}, split))
+            ref.log_metrics(_clean({f"sd/{k}": v[1] for k, v in metrics.items()}, split))
+            tracker.finish(ref)
+        runs[group] = ref.run_id
+    return runs
+
+
+def _write_results(cfg: Config, tracker: Tracker, results: Results, folder: Path) -> str:
+    """Tables, csv, plots and the config (besides the figures already in `folder`) into the
+    parent run's artifacts and `<output>/results`; returns the tables."""
+    split = cfg.eval.split
     table = report.tables(results)
     (folder / "results.md").write_text(table + "\n")
     report.write_csv(results, folder / "results.csv")
@@ -109,18 +134,46 @@ def _publish(
     return table
 
 
+def _group_params(cfg: Config, group: list[Reading], rel_flops: float) -> dict[str, Any]:
+    """What tells an ensemble reading from the others (its replicas differ by teachers only)."""
+    r = group[0]
+    scored = cfg.model.num_modes * len(r.members) if r.method == "all" else cfg.eval.num_modes
+    return {
+        "K": len(r.members),
+        "tau": r.tau,
+        "M_T": scored,
+        "method": r.method,
+        "threshold": r.threshold,
+        "iterations": r.iterations,
+        "sweep": r.sweep,
+        "model": model_preset(cfg.model),
+        "rel-FLOPs": rel_flops,
+        "replicas": len(group),
+    }
+
+
+def _reference(
+    tracker: Tracker,
+    teachers: list[Trained],
+    models: list[Trained],
+    targets: dict[str, dict[str, Any]],
+    ensembles: dict[str, str],
+) -> None:
+    """Tags that point at the runs a pipeline uses, wherever they were made: `runs` on the
+    parent run (name -> run id of every model and ensemble group), `teacher_runs` on every
+    student run."""
+    by_key = {t.key: t.run_id for t in teachers}
+    used = {**{m.name: m.run_id for m in (*teachers, *models)}, **ensembles}
+    tracker.set_tags(tracker.parent, {"runs": json.dumps(used)})
+    for m in models:
+        if m.name in targets:
+            runs = ",".join(by_key[k] for k in targets[m.name]["teachers"])
+            tracker.set_tags(tracker.ref(m.run_id), {"teacher_runs": runs})
+
+
 def _clean(metrics: dict[str, float], split: str) -> dict[str, float]:
     """`<split>/<metric>` (e.g. `val/minADE`), without NaN (MLflow refuses them)."""
     return {f"{split}/{k}": v for k, v in metrics.items() if v == v}
-
-
-@contextmanager
-def _stage(name: str) -> Iterator[None]:
-    """Prints when a stage starts and how long it took: the DAG's progress at a glance."""
-    print(f"[{name}] ...", flush=True)
-    t0 = time.perf_counter()
-    yield
-    print(f"[{name}] done in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
 def _evaluate(
@@ -147,30 +200,44 @@ def _evaluate(
 
 def run(cfg: Config) -> dict[str, Any]:
     """Runs the five stages; returns the results and where everything went."""
+    with Display() as display:
+        return _run(cfg, display)
+
+
+def _run(cfg: Config, display: Display) -> dict[str, Any]:
     t0 = time.perf_counter()
-    out = data_dir(cfg)
-    manifest = prepare(cfg, out)  # 1. prepare
-    print(summary(manifest, out), flush=True)
-    check_split(manifest, cfg.eval.split)
-    _start_ray(cfg)
     uri = resolve_uri(cfg.mlflow.tracking_uri, cfg.output)
-    pipeline = fingerprint(to_dict(cfg))
+    check_output(cfg.output)
+    out = data_dir(cfg)
+    with display.stage("1/5 prepare"):
+        manifest = prepare(cfg, out)
+        display.note(summary(manifest, out))
+    check_split(manifest, cfg.eval.split)
+    cluster.start(cfg.ray)
+    # How the job runs (ray.*) is no part of what it computes: a rerun with ray.verbose=true
+    # is the same pipeline.
+    pipeline = fingerprint({k: v for k, v in to_dict(cfg).items() if k != "ray"})
     tracker = Tracker(
         uri,
         cfg.mlflow.experiment,
         f"pipeline-K={cfg.K}-{pipeline}",
         to_dict(cfg),
         {"K": str(cfg.K), "pipeline": pipeline},
+        key=pipeline,
     )
+    if not tracker.resumed:
+        splits = [("train", "training"), (cfg.eval.split, "evaluation")]
+        inputs = [DataInput.split(_data_name(cfg), n, manifest, c) for n, c in splits]
+        tracker.log_inputs(tracker.parent, inputs)
     try:
-        with _stage("2/5 teachers"):
+        with display.stage("2/5 teachers"):
             teachers, baselines = train_teachers(cfg, manifest, tracker)
         plans = students(cfg)
-        with _stage("3/5 ensemble"):
+        with display.stage("3/5 ensemble"):
             targets = build_all(cfg, manifest, teachers, plans)
-        with _stage("4/5 students"):
+        with display.stage("4/5 students"):
             pupils = train_students(cfg, manifest, plans, targets, tracker)
-        with _stage("5/5 evaluate"):
+        with display.stage("5/5 evaluate"):
             results = _evaluate(cfg, manifest, teachers, [*baselines, *pupils])
             trained = {t.name: t for t in (*teachers, *baselines, *pupils)}
             with tempfile.TemporaryDirectory() as tmp:
@@ -184,7 +251,9 @@ def run(cfg: Config) -> dict[str, Any]:
                         trained[main_student].checkpoint,
                         folder / "scenes.png",
                     )
-                table = _publish(cfg, tracker, results, trained, folder)
+                ensembles = _log_runs(cfg, tracker, manifest, results, trained)
+                table = _write_results(cfg, tracker, results, folder)
+            _reference(tracker, teachers, [*baselines, *pupils], targets, ensembles)
     except BaseException:
         tracker.finish(tracker.parent, "FAILED")
         raise

@@ -16,7 +16,7 @@ from orchestration.config import Config
 from orchestration.ensemble import build_targets, ensemble_key
 from orchestration.study import StudentPlan
 from orchestration.teachers import gt_job, train_key
-from orchestration.tracking import Tracker
+from orchestration.tracking import DataInput, Tracker
 from orchestration.trainers import Launch, Trained, fit_all
 
 
@@ -47,6 +47,7 @@ def _launch(
         "N_S": plan.model.num_modes,
         "sweep": plan.sweep,
     }
+    distilled = DataInput(f"distill/{targets['key']}", (folder,), targets["rows"], "training")
     return Launch(
         plan.name,
         key,
@@ -58,6 +59,10 @@ def _launch(
         # would all wait on it forever (seen with 2 students on 2 CPUs; the listing task's
         # resources cannot be set). Materialised blocks only need the split coordinator.
         datasets=lambda: {"train": ray.data.read_parquet(folder).materialize()},
+        params={"w_gt": d.w_gt, "w_var": d.w_var},
+        inputs=[distilled],
+        # the main students become versions of one registered model; the ablations do not
+        register="" if plan.sweep else f"{cfg.mlflow.experiment}-student",
     )
 
 

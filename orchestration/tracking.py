@@ -1,4 +1,10 @@
-"""MLflow tracking for the DAG: one parent run per invocation, a child run per replica/stage.
+"""MLflow tracking for the DAG: one run per trained model, one per pipeline and per ensemble group.
+
+Every run carries a `key` tag (the hash of what it stands for: a training run's key, a pipeline's
+config, a pipeline and an ensemble group), and `Tracker.run` finds the run of a key before it
+makes one: an identical rerun adds no runs, `K=5` after `K=4` adds one teacher run, and a
+pipeline that reuses models references their runs (tags `models`, `teacher_runs`) instead of
+copying them. A killed training run continues in its own MLflow run when Ray resumes it.
 
 The driver creates every run and hands `RunRef`s to Ray workers, which log through an
 `MlflowClient` bound to the absolute tracking URI: workers run in another cwd, so nothing may
@@ -7,32 +13,63 @@ depend on MLflow's implicit `./mlflow.db` default or on an active-run context.
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mlflow.entities import Metric, Param
+from mlflow.entities import Dataset, DatasetInput, InputTag, Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
+from mlflow.tracking.context.registry import resolve_tags
+from mlflow.utils.mlflow_tags import (
+    MLFLOW_DATASET_CONTEXT,
+    MLFLOW_GIT_COMMIT,
+    MLFLOW_PARENT_RUN_ID,
+    MLFLOW_SOURCE_NAME,
+)
+from pyarrow.fs import FileSelector
+
+from orchestration.config import ConfigError, fingerprint
+from scenes.shards import filesystem
+
+# MLflow 3's UI opens an experiment on the page of its kind (the tag is read by the UI; the
+# values are those of its experiment-kind selector): ours holds training runs, not GenAI traces.
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+_REPO = Path(__file__).resolve().parents[1]
 
 
 def resolve_uri(configured: str, output: str) -> str:
     """The tracking URI: the config's, else $MLFLOW_TRACKING_URI, else sqlite in `output`.
 
     A local sqlite path is made absolute so that Ray workers in other folders reach the same store.
+
+    Raises:
+        ConfigError: naming `mlflow.tracking_uri`, for a URI output without one.
     """
     uri = configured or os.environ.get("MLFLOW_TRACKING_URI", "")
     if not uri:
         if "://" in output:
-            raise ValueError(
+            raise ConfigError(
                 f"mlflow.tracking_uri: required when output is a URI ({output}); "
                 "set it or MLFLOW_TRACKING_URI"
             )
         Path(output).mkdir(parents=True, exist_ok=True)
         uri = f"sqlite:///{Path(output).resolve()}/mlflow.db"
     return uri
+
+
+def artifact_location(uri: str) -> str | None:
+    """Where a new experiment of a local sqlite store keeps its artifacts: `mlartifacts/` beside
+    the database (MLflow's own default is `./mlruns` of whatever folder the job started in).
+    Servers and other stores choose for themselves (None)."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    return (Path(uri[len("sqlite:///") :]).parent / "mlartifacts").as_uri()
 
 
 def flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
@@ -47,6 +84,62 @@ def flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
     return out
 
 
+def source_tags() -> dict[str, str]:
+    """MLflow's source tags (user, entry point) and the git commit of this checkout, if any."""
+    tags = resolve_tags({MLFLOW_SOURCE_NAME: "orchestration"})
+    try:
+        git = subprocess.run(
+            ["git", "-C", str(_REPO), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return tags
+    if git.returncode == 0 and git.stdout.strip():
+        tags[MLFLOW_GIT_COMMIT] = git.stdout.strip()
+    return tags
+
+
+@dataclass(frozen=True)
+class DataInput:
+    """A dataset a run read: shard files (or a folder of them) and their row count."""
+
+    name: str
+    paths: tuple[str, ...]
+    rows: int | None  # None: not counted here
+    context: str  # "training", "validation" or "evaluation"
+
+    @classmethod
+    def split(cls, data: str, name: str, manifest: dict[str, Any], context: str) -> DataInput:
+        """A split of a prepared dataset (`data`: its folder name) from its manifest."""
+        split = manifest["splits"][name]
+        paths = tuple(s["path"] for s in split["shards"])
+        return cls(f"{data}/{name}", paths, split["examples"], context)
+
+    def entity(self) -> DatasetInput:
+        """The MLflow input, with a digest of the shards' names, sizes and rows."""
+        files = []
+        for path in self.paths:
+            fs, p = filesystem(path)
+            info = fs.get_file_info(p)
+            if info.is_file:
+                files.append((Path(p).name, info.size))
+            else:  # a folder: the files in it
+                listed = fs.get_file_info(FileSelector(p, recursive=True))
+                files += sorted((i.path[len(p) :], i.size) for i in listed if i.is_file)
+        digest = fingerprint({"files": files, "rows": self.rows})
+        source = self.paths[0] if len(self.paths) == 1 else os.path.dirname(self.paths[0])
+        dataset = Dataset(
+            name=self.name,
+            digest=digest,
+            source_type="local" if "://" not in source else source.split("://")[0],
+            source=json.dumps({"uri": source}),
+            profile=json.dumps({"num_rows": self.rows, "num_files": len(files)}),  # null: unknown
+        )
+        return DatasetInput(dataset, tags=[InputTag(MLFLOW_DATASET_CONTEXT, self.context)])
+
+
 @dataclass(frozen=True)
 class RunRef:
     """What a Ray worker needs to log into a run the driver created (picklable)."""
@@ -58,15 +151,23 @@ class RunRef:
         return MlflowClient(tracking_uri=self.tracking_uri)
 
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
-        """Logs finite float metrics in one batch call."""
-
+        """Logs float metrics in one batch call."""
+        if not metrics:
+            return
         now = int(time.time() * 1000)
         batch = [Metric(k, float(v), now, step or 0) for k, v in metrics.items()]
         self.client().log_batch(self.run_id, metrics=batch)
 
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        """Logs params (MLflow refuses a changed value, accepts the same one again)."""
+        items = sorted((k, str(v)[:6000]) for k, v in params.items())
+        for i in range(0, len(items), 100):  # MLflow caps a batch at 100 params
+            chunk = [Param(k, v) for k, v in items[i : i + 100]]
+            self.client().log_batch(self.run_id, params=chunk)
+
 
 class Tracker:
-    """The parent run of one pipeline invocation and the factory of its child runs."""
+    """The parent run of one pipeline (found again by its key) and the factory of the others."""
 
     def __init__(
         self,
@@ -75,36 +176,97 @@ class Tracker:
         run_name: str,
         params: Mapping[str, Any],
         tags: Mapping[str, str],
+        key: str = "",
     ) -> None:
         self.uri = tracking_uri
         self.client = MlflowClient(tracking_uri=tracking_uri)
         exp = self.client.get_experiment_by_name(experiment)
-        self.experiment_id = exp.experiment_id if exp else self.client.create_experiment(experiment)
-        run = self.client.create_run(
-            self.experiment_id, run_name=run_name, tags={"stage": "pipeline", **tags}
-        )
-        self.parent = RunRef(tracking_uri, run.info.run_id)
-        items = sorted(flatten(params).items())
-        for i in range(0, len(items), 100):  # MLflow caps a batch at 100 params
-            chunk = [Param(k, v[:6000]) for k, v in items[i : i + 100]]
-            self.client.log_batch(self.parent.run_id, params=chunk)
+        if exp is None:
+            self.experiment_id = self.client.create_experiment(
+                experiment, artifact_location=artifact_location(tracking_uri)
+            )
+        else:
+            self.experiment_id = exp.experiment_id
+        if exp is None or exp.tags.get(EXPERIMENT_KIND[0]) != EXPERIMENT_KIND[1]:
+            self.client.set_experiment_tag(self.experiment_id, *EXPERIMENT_KIND)
+        self._source = source_tags()
+        self._inputs_lock = threading.Lock()
+        self.parent_key = key
+        self.parent = RunRef(tracking_uri, "")  # the parent has no parent
+        ref, created = self.run(run_name, tags.get("stage", "pipeline"), key, flatten(params), tags)
+        self.parent, self.resumed = ref, not created
+        if self.resumed:
+            self.client.update_run(ref.run_id, status="RUNNING")
 
-    def child(self, name: str, stage: str, **tags: Any) -> RunRef:
-        """A child run `name` tagged with `stage` (and e.g. `K`), under the parent."""
-        run = self.client.create_run(
-            self.experiment_id,
-            run_name=name,
-            tags={
-                "mlflow.parentRunId": self.parent.run_id,
-                "stage": stage,
-                **{k: str(v) for k, v in tags.items()},
-            },
+    def find(self, key: str) -> str | None:
+        """The id of the run tagged `key` in this experiment (the oldest), if there is one."""
+        runs = self.client.search_runs(
+            [self.experiment_id],
+            f"tags.key = '{key}'",
+            max_results=1,
+            order_by=["attributes.start_time ASC"],
         )
-        return RunRef(self.uri, run.info.run_id)
+        return runs[0].info.run_id if runs else None
+
+    def run(
+        self,
+        name: str,
+        stage: str,
+        key: str = "",
+        params: Mapping[str, Any] | None = None,
+        tags: Mapping[str, Any] | None = None,
+    ) -> tuple[RunRef, bool]:
+        """The run of `key` if one exists, else a new child of the parent run named `name`.
+
+        Args:
+            name: The run name (`teacher#0`, `ensemble-K=4`).
+            stage: Its `stage` tag.
+            key: What it stands for; "" always makes a new run.
+            params: Params of a new run (those that tell it from its siblings).
+            tags: Tags of a new run, besides `stage`, `key`, the parent and the source.
+
+        Returns:
+            The run, and whether it was made now.
+        """
+        found = self.find(key) if key else None
+        if found is not None:
+            return RunRef(self.uri, found), False
+        all_tags = {**self._source, "stage": stage, **{k: str(v) for k, v in (tags or {}).items()}}
+        if key:
+            all_tags["key"] = key
+        if self.parent.run_id:
+            all_tags[MLFLOW_PARENT_RUN_ID] = self.parent.run_id
+        run = self.client.create_run(self.experiment_id, run_name=name, tags=all_tags)
+        ref = RunRef(self.uri, run.info.run_id)
+        if params:
+            ref.log_params(params)
+        return ref, True
 
     def ref(self, run_id: str) -> RunRef:
         """A handle on an existing run of this store."""
         return RunRef(self.uri, run_id)
+
+    def resume(self, ref: RunRef) -> None:
+        """Marks a run found again (a killed training run that Ray resumes) as running."""
+        self.client.update_run(ref.run_id, status="RUNNING")
+
+    def set_tags(self, ref: RunRef, tags: Mapping[str, Any]) -> None:
+        batch = [RunTag(k, str(v)[:8000]) for k, v in tags.items()]
+        self.client.log_batch(ref.run_id, tags=batch)
+
+    def log_new(self, ref: RunRef, metrics: Mapping[str, float], params: Mapping[str, Any]) -> None:
+        """Logs the metrics and params the run does not have yet (a run keeps the values of
+        its first evaluation when later pipelines reuse its model)."""
+        data = self.client.get_run(ref.run_id).data
+        ref.log_metrics({k: v for k, v in metrics.items() if k not in data.metrics})
+        ref.log_params({k: v for k, v in params.items() if k not in data.params})
+
+    def log_inputs(self, ref: RunRef, inputs: list[DataInput]) -> None:
+        """Logs datasets as the run's inputs. One thread at a time: MLflow's sqlite store looks
+        a dataset up before it inserts it, so two runs logging a new dataset at once collide."""
+        if inputs:
+            with self._inputs_lock:
+                self.client.log_inputs(ref.run_id, datasets=[i.entity() for i in inputs])
 
     def finish(self, ref: RunRef, status: str = "FINISHED") -> None:
         self.client.set_terminated(ref.run_id, status=status)

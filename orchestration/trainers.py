@@ -16,9 +16,10 @@ leaves `<output>/models/<key>.json`; a rerun reuses it without training.
 from __future__ import annotations
 
 import os
+import posixpath
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +27,10 @@ import ray
 import ray.train
 from ray.train.torch import TorchTrainer
 
+from models.presets import PRESETS, WayformerConfig
+from orchestration import mlmodels, progress
 from orchestration.config import TrainConfig
-from orchestration.tracking import Tracker
+from orchestration.tracking import DataInput, RunRef, Tracker
 from orchestration.training import TrainJob, train_loop
 from scenes.shards import read_json, write_json
 
@@ -46,7 +49,12 @@ class Trained:
 
 @dataclass
 class Launch:
-    """One run to launch: `job` on `datasets` (Ray Datasets, or a factory building them)."""
+    """One run to launch: `job` on `datasets` (Ray Datasets, or a factory building them).
+
+    `params` are MLflow params beside those read off the job (model preset, seed, modes, epochs,
+    ...); `inputs` are datasets beside the job's shard files; `register` is the registered model
+    the trained model becomes a version of ("" for none).
+    """
 
     name: str
     key: str
@@ -54,6 +62,9 @@ class Launch:
     stage: str
     tags: dict[str, Any]
     datasets: Callable[[], dict[str, Any]] | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+    inputs: list[DataInput] = field(default_factory=list)
+    register: str = ""
 
 
 def storage_path(output: str) -> str:
@@ -72,19 +83,76 @@ def parallel_slots(train: TrainConfig) -> int:
     return max(1, int(res.get("CPU", 1) // (train.num_workers * train.cpus_per_worker)))
 
 
+def model_preset(model: WayformerConfig) -> str:
+    """The preset `model` is (`student`), or the nearest one and what differs
+    (`student(num_modes=20)`)."""
+    mine = asdict(model)
+
+    def changes(name: str) -> dict[str, Any]:
+        return {k: v for k, v in mine.items() if asdict(PRESETS[name])[k] != v}
+
+    name = min(PRESETS, key=lambda n: len(changes(n)))
+    diff = ", ".join(f"{k}={v}" for k, v in changes(name).items())
+    return f"{name}({diff})" if diff else name
+
+
+def _params(launch: Launch) -> dict[str, Any]:
+    """What tells this run from its siblings in MLflow's compare views (`train_steps` comes
+    from the worker, `rel-FLOPs` from the evaluation)."""
+    job = launch.job
+    return {
+        "role": launch.stage,
+        "model": model_preset(job.model),
+        "num_modes": job.model.num_modes,
+        "seed": job.seed,
+        "epochs": job.epochs,
+        "batch_size": job.batch_size,
+        "lr": job.lr,
+        "loss": job.kind,
+        **launch.tags,
+        **launch.params,
+    }
+
+
+def _inputs(launch: Launch) -> list[DataInput]:
+    """The example shards the job reads (named `<data folder>/<split>`), then the launch's."""
+    job = launch.job
+    data = posixpath.basename(posixpath.dirname(posixpath.dirname(job.val_paths[0])))
+    shards = [DataInput(f"{data}/val", tuple(job.val_paths), None, "validation")]
+    if job.train_paths:
+        train = DataInput(f"{data}/train", tuple(job.train_paths), job.train_rows, "training")
+        shards.insert(0, train)
+    return [*shards, *launch.inputs]
+
+
+def _log_model(tracker: Tracker, ref: RunRef, launch: Launch, checkpoint: str) -> None:
+    """The trained model as an MLflow model of its run, once (tag `model_uri`)."""
+    if "model_uri" in tracker.client.get_run(ref.run_id).data.tags:
+        return
+    inputs = mlmodels.example(launch.job.val_paths)
+    uri = mlmodels.log_model(ref, tracker.experiment_id, checkpoint, inputs, launch.register)
+    tracker.set_tags(ref, {"model_uri": uri})
+
+
 def _fit(launch: Launch, train: TrainConfig, output: str, tracker: Tracker) -> Trained:
+    display = progress.current()
     record_path = f"{output}/models/{launch.key}.json"
     record = read_json(record_path)
+    ref, created = tracker.run(launch.name, launch.stage, launch.key, _params(launch), launch.tags)
+    if created:
+        tracker.log_inputs(ref, _inputs(launch))
     if record is not None:
-        ref = tracker.child(launch.name, launch.stage, reused="true", key=launch.key, **launch.tags)
-        ref.log_metrics(record["metrics"])
-        tracker.client.log_param(ref.run_id, "checkpoint", record["checkpoint"])
-        tracker.finish(ref)
+        display.reused(launch.name)
+        if created:  # trained before, but this tracking store has no run of it yet
+            ref.log_metrics(record["metrics"])
+            ref.log_params({"checkpoint": record["checkpoint"]})
+            tracker.finish(ref)
+        _log_model(tracker, ref, launch, record["checkpoint"])
         return Trained(**{**record, "run_id": ref.run_id, "reused": True})
 
-    ref = tracker.child(launch.name, launch.stage, key=launch.key, **launch.tags)
-    job = launch.job
-    job.run = ref
+    if not created:  # an earlier attempt was killed: Ray resumes it, and so does its run
+        tracker.resume(ref)
+    job = replace(launch.job, run=ref, progress=display.reporter(launch.name))
     trainer = TorchTrainer(
         train_loop,
         train_loop_config={"job": job},
@@ -101,16 +169,20 @@ def _fit(launch: Launch, train: TrainConfig, output: str, tracker: Tracker) -> T
         ),
         datasets=launch.datasets() if launch.datasets else None,
     )
+    display.running(launch.name)
     try:
         result = trainer.fit()
     except Exception:
+        display.done(launch.name, {}, failed=True)
         tracker.finish(ref, "FAILED")
         raise
     metrics = {k: float(v) for k, v in result.metrics.items() if isinstance(v, int | float)}
-    tracker.client.log_param(ref.run_id, "checkpoint", result.checkpoint.path)
-    tracker.finish(ref)
+    ref.log_params({"checkpoint": result.checkpoint.path})
     trained = Trained(launch.name, launch.key, result.checkpoint.path, metrics, ref.run_id)
     write_json({k: v for k, v in asdict(trained).items() if k != "reused"}, record_path)
+    _log_model(tracker, ref, launch, trained.checkpoint)
+    tracker.finish(ref)
+    display.done(launch.name, metrics)
     return trained
 
 
@@ -124,6 +196,8 @@ def fit_all(
     """
     if not launches:
         return []
+    for launch in launches:
+        progress.current().queued(launch.name)
     with ThreadPoolExecutor(max_workers=min(len(launches), parallel_slots(train))) as pool:
         futures = [pool.submit(_fit, launch, train, output, tracker) for launch in launches]
         return [f.result() for f in futures]
