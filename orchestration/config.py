@@ -28,6 +28,18 @@ DATASETS = ("synthetic", "av2", "womd", "eth_ucy")
 ENSEMBLE_METHODS = ("aggregate", "endpoint_nms", "top")
 DISTILL_FORMS = ("mean", "sampled", "one_to_one")
 ETH_UCY_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
+# Where the public data samples are (never copied into the repository): $MOTION_DISTILL_DATA,
+# else ../shared/data beside the repository. Configs name a sample as `${samples:eth_ucy}`.
+SAMPLES_ENV = "MOTION_DISTILL_DATA"
+
+
+def samples_dir() -> str:
+    """The data samples' folder (see SAMPLES_ENV)."""
+    beside_repo = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
+    return os.environ.get(SAMPLES_ENV) or os.path.abspath(beside_repo)
+
+
+OmegaConf.register_new_resolver("samples", lambda name="": os.path.join(samples_dir(), name))
 
 
 @dataclass
@@ -292,7 +304,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
             {"override /student": "tiny"},
         ],
         "K": 4,
-        "data": {"root": "../shared/data/eth_ucy"},
+        "data": {"root": "${samples:eth_ucy}"},
         "model": {"num_modes": 20},
         "student": {"num_modes": 20},
         "train": {"epochs": 2},

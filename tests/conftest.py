@@ -1,7 +1,8 @@
-"""Test-wide settings: no network from Ray, quiet progress bars, quick Ray Train health checks."""
+"""Test-wide settings (no network from Ray, quiet progress bars, quick Ray Train health checks)
+and fixtures: the data samples, a local Ray, a real `mlflow server`, free ports."""
 
 import os
-import socket
+import signal
 import subprocess
 import sys
 import time
@@ -16,22 +17,42 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
 os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.1")
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+import ray
+
+from orchestration import cluster
+from orchestration.cluster import free_port
+from orchestration.config import SAMPLES_ENV, RayConfig, samples_dir
+
+
+class Samples:
+    """The data samples' folder: `samples / "av2"` is that sample, and a test that asks for an
+    absent one is skipped (under CI=true it fails: CI must have every sample)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+
+    def __truediv__(self, name: str) -> Path:
+        path = self.root / name
+        if not path.exists():
+            reason = f"sample {path} is missing (set {SAMPLES_ENV}; README: Data samples)"
+            if os.environ.get("CI") == "true":
+                pytest.fail(reason)
+            pytest.skip(reason)
+        return path
 
 
 @pytest.fixture(scope="session")
-def shared_data() -> Path:
+def shared_data() -> Samples:
     """The real data samples (read-only; never copied into the repo)."""
-    if not SHARED_DATA.is_dir():
-        pytest.fail(f"{SHARED_DATA} is missing: the samples come with ../shared")
-    return SHARED_DATA
+    return Samples(Path(samples_dir()))
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+@pytest.fixture(scope="module")
+def local_ray() -> Iterator[None]:
+    """A local Ray of 2 CPUs for a test module, started as the jobs start theirs."""
+    cluster.start(RayConfig(num_cpus=2))
+    yield
+    ray.shutdown()
 
 
 @pytest.fixture
@@ -60,7 +81,8 @@ def mlflow_server(tmp_path_factory) -> Iterator[str]:
         str(root / "artifacts"),
     ]
     log = (root / "server.log").open("w")
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    # its own session: the server's workers and job runners end with it
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     uri = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -73,9 +95,13 @@ def mlflow_server(tmp_path_factory) -> Iterator[str]:
         except OSError:
             time.sleep(0.5)
     else:
-        proc.kill()
+        os.killpg(proc.pid, signal.SIGKILL)
         pytest.fail("mlflow server did not answer /health within 120 s")
     yield uri
-    proc.terminate()
-    proc.wait(timeout=30)
+    os.killpg(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
     log.close()

@@ -1,32 +1,31 @@
 """The whole DAG on a real local Ray (2 CPUs) against a real `mlflow server` on 127.0.0.1."""
 
+import json
 import math
 import subprocess
 import sys
 from pathlib import Path
 
+import mlflow
+import mlflow.pytorch
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import ray
+import torch
 from mlflow.tracking import MlflowClient
 
+from models.wayformer import INPUT_KEYS
+from orchestration import checkpoints
 from orchestration.config import load
 from orchestration.prepare import prepare
 from orchestration.run import data_dir, run
 from orchestration.teachers import train_teachers
-from orchestration.tracking import Tracker
+from orchestration.tracking import EXPERIMENT_KIND, Tracker
 from orchestration.training import TEACHER_KEYS
+from scenes.shards import collate, read_shard
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("local_ray")]
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def local_ray():
-    ray.init(address="local", num_cpus=2, include_dashboard=False)
-    yield
-    ray.shutdown()
 
 
 # A scaling study in miniature: every kind of student and ensemble reading once.
@@ -126,43 +125,101 @@ def test_every_stage_leaves_its_output(first):
         assert (out / "results" / png).stat().st_size > 10_000, png
 
 
-def test_mlflow_run_tree(first, mlflow_server):
-    _, done = first
-    client = MlflowClient(tracking_uri=mlflow_server)
-    parent = client.get_run(done["run_id"])
-    assert parent.data.params["K"] == "2" and parent.data.params["data.name"] == "synthetic"
+def children(client, done):
     runs = client.search_runs(
         [done["experiment_id"]], f"tags.mlflow.parentRunId = '{done['run_id']}'"
     )
-    by_name = {r.info.run_name: r for r in runs}
+    return {r.info.run_name: r for r in runs}
+
+
+def test_mlflow_run_tree(first, mlflow_server):
+    _, done = first
+    client = MlflowClient(tracking_uri=mlflow_server)
+    exp = client.get_experiment(done["experiment_id"])
+    assert exp.tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]  # the UI opens on its runs
+    parent = client.get_run(done["run_id"])
+    assert parent.data.params["K"] == "2" and parent.data.params["data.name"] == "synthetic"
+    assert len(parent.data.tags["mlflow.source.git.commit"]) == 40
+    by_name = children(client, done)
     groups = {"ensemble-K=1", "ensemble-K=2", "ensemble-tau=4", "ensemble-thr=1"}
     groups |= {"ensemble-top", "ensemble-all"}
     expected = {"teacher#0", "teacher#1", "baseline#0", "baseline#1", *STUDENTS, *groups}
     assert set(by_name) == expected
-    assert {r.data.tags["stage"] for r in runs} == {"teacher", "baseline", "student", "ensemble"}
-    assert by_name["ensemble-K=2"].data.tags["K"] == "2"
-    assert by_name["ensemble-K=1"].data.tags["replicas"] == "2"
+    assert {r.data.tags["stage"] for r in by_name.values()} == {
+        "teacher",
+        "baseline",
+        "student",
+        "ensemble",
+    }
+    # every child carries as params what tells it from its siblings
+    for name, r in by_name.items():
+        p = r.data.params
+        assert {"model", "rel-FLOPs"} <= set(p), name
+        if r.data.tags["stage"] == "ensemble":
+            assert {"K", "tau", "M_T", "method", "replicas"} <= set(p), name
+        else:
+            assert {"seed", "num_modes", "epochs", "train_steps", "checkpoint"} <= set(p), name
+            assert int(p["train_steps"]) > 0 and "model_uri" in r.data.tags, name
+        if r.data.tags["stage"] == "student":
+            assert {"K", "tau", "M_T", "N_S", "form"} <= set(p), name
+            assert len(r.data.tags["teacher_runs"].split(",")) == int(p["K"]), name
+    assert by_name["ensemble-K=1"].data.params["replicas"] == "2"
+    assert by_name["ensemble-K=2"].data.params["rel-FLOPs"] == "2.0"
+    assert by_name["student-MT=6-NS=6-1:1#0"].data.params["form"] == "one_to_one"
     assert math.isfinite(by_name["ensemble-K=1"].data.metrics["val/sd/minADE"])
     teacher = by_name["teacher#0"]
-    assert teacher.data.tags["seed"] == "0" and "checkpoint" in teacher.data.params
+    assert teacher.data.params["seed"] == "0" and teacher.data.params["model"] == "tiny"
     assert math.isfinite(teacher.data.metrics["val_loss"])  # logged by the Ray worker
+    inputs = {d.dataset.name: d for d in teacher.inputs.dataset_inputs}
+    train = next(d for d in inputs.values() if d.tags[0].value == "training")
+    assert train.dataset.name.endswith("/train") and len(train.dataset.digest) == 12
     student = by_name["student-tau=4#0"]
-    assert student.data.tags["tau"] == "4.0" and student.data.tags["sweep"] == "tau"
+    assert student.data.params["tau"] == "4.0" and student.data.params["sweep"] == "tau"
     assert math.isfinite(student.data.metrics["val/minADE"])
-    # metric vs K can be charted from the ensemble runs
-    ens = client.search_runs([done["experiment_id"]], "tags.stage = 'ensemble'")
-    assert {r.data.tags["K"] for r in ens} >= {"1", "2"}
+    assert any(d.dataset.name.startswith("distill/") for d in student.inputs.dataset_inputs)
+    # the compare views can plot a metric against K: ensemble runs are searchable by params.K
+    ens = client.search_runs([done["experiment_id"]], "params.K = '2' and tags.stage = 'ensemble'")
+    assert {r.info.run_name for r in ens} >= {"ensemble-K=2"}
     artifacts = {a.path for a in client.list_artifacts(done["run_id"])}
     assert {"results.md", "results.csv", "scaling.png", "tau.png", "scenes.png"} <= artifacts
 
 
-def test_rerun_computes_nothing_and_k_plus_one_trains_one_teacher(first):
+def test_registered_student_predicts_as_its_checkpoint(first, mlflow_server):
     overrides, done = first
+    (student,) = [s for s in done["students"] if s.name == "student-K=2#0"]
+    client = MlflowClient(tracking_uri=mlflow_server)
+    (version,) = [
+        v
+        for v in client.search_model_versions("name = 'dag-test-student'")
+        if v.run_id == student.run_id
+    ]
+    mlflow.set_tracking_uri(mlflow_server)
+    logged = mlflow.pytorch.load_model(f"models:/dag-test-student/{version.version}")
+    cfg = load(overrides)
+    (val,) = Path(data_dir(cfg), "val").glob("shard-*.parquet")
+    batch = {k: v[:16] for k, v in collate(read_shard(str(val), list(INPUT_KEYS))).items()}
+    with torch.no_grad():
+        got, want = logged(batch), checkpoints.load(student.checkpoint)(batch)
+    for name in ("logits", "mean", "log_std"):
+        torch.testing.assert_close(getattr(got, name), getattr(want, name), atol=1e-5, rtol=0)
+
+
+def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(first, mlflow_server):
+    overrides, done = first
+    client = MlflowClient(tracking_uri=mlflow_server)
+
+    def count(stage=None):
+        where = f"tags.stage = '{stage}'" if stage else ""
+        return len(client.search_runs([done["experiment_id"]], where, max_results=1000))
+
+    runs, teachers = count(), count("teacher")
     again = run(load([*overrides, *STUDY]))
     models = (*again["teachers"], *again["baselines"], *again["students"])
     assert all(t.reused for t in models)
     assert all(t["reused"] for t in again["targets"].values())
     assert again["results"] == done["results"]
+    assert again["run_id"] == done["run_id"] and count() == runs  # the same parent, no new run
+    assert [t.run_id for t in again["teachers"]] == [t.run_id for t in done["teachers"]]
 
     more = run(load([*overrides, "K=3"]))  # without the study: one student, one baseline
     assert [t.reused for t in more["teachers"]] == [True, True, False]
@@ -170,6 +227,11 @@ def test_rerun_computes_nothing_and_k_plus_one_trains_one_teacher(first):
     assert more["baselines"][0].reused  # the baseline does not depend on K
     assert not more["targets"]["student-K=3#0"]["reused"]  # a new teacher set: new targets
     assert "ensemble-K=3#0" in more["results"]
+    assert count("teacher") == teachers + 1  # reused teachers are referenced, not copied
+    used = json.loads(client.get_run(more["run_id"]).data.tags["runs"])
+    assert used["teacher#0"] == done["teachers"][0].run_id
+    assert set(children(client, more)) >= {"teacher#2", "student-K=3#0", "ensemble-K=3"}
+    assert "teacher#0" not in children(client, more)
 
 
 def test_worker_death_restores_from_last_checkpoint(tmp_path):
@@ -200,12 +262,17 @@ def test_worker_death_restores_from_last_checkpoint(tmp_path):
         ("no_such_key=1", "no_such_key"),
         ("ensemble.num_modes=65", "ensemble.num_modes"),  # > K * N_T = 4 * 16
         ("distill.form=one_to_one", "distill.form"),  # N_S = 6 != M_T = 8 below
+        ("output=s3://motion-distill-test/run", "mlflow.tracking_uri"),  # where would runs go?
+        # no network here: the bucket does not answer
+        ("output=s3://motion-distill-test/run mlflow.tracking_uri=sqlite:////tmp/x.db", "output"),
     ],
 )
 def test_bad_config_exits_2_before_ray_starts(override, key, tmp_path):
     extra = ["ensemble.num_modes=8"] if "one_to_one" in override else []
+    output = [] if override.startswith("output=") else [f"output={tmp_path}"]
+    args = [*output, *override.split(), *extra]
     proc = subprocess.run(
-        [sys.executable, "-m", "orchestration.run", override, *extra, f"output={tmp_path}"],
+        [sys.executable, "-m", "orchestration.run", *args],
         capture_output=True,
         text=True,
         timeout=120,

@@ -21,19 +21,12 @@ from orchestration.prepare import prepare, summary
 from scenes.schema import DataError, validate
 from scenes.shards import read_shard
 
-pytestmark = [pytest.mark.slow, pytest.mark.ray]
+pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.usefixtures("local_ray")]
 
 AV2_TRAIN = "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca"
 AV2_TEST = "0a0af725-fbc3-41de-b969-3be718f694e2"
 WOMD = "motion_data_one_scenario.tfrecord"
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def local_ray():
-    ray.init(address="local", num_cpus=2, include_dashboard=False)  # never a running cluster
-    yield
-    ray.shutdown()
 
 
 def config(*overrides):
