@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 import ray
-import ray.train
 
 _CLEAR_BLOCK = "\x1b[{n}F\x1b[J"  # cursor up n lines to their start, clear to the end
 _current: Display | None = None
@@ -59,9 +58,10 @@ class Progress:
     _last: float = field(default=0.0, repr=False)
     _on: bool = field(default=False, repr=False)
 
-    def start(self, total_steps: int, epochs: int, first_epoch: int) -> None:
-        """Called once per attempt, before the first step (`first_epoch` > 0 after a restore)."""
-        self._on = self.board is not None and ray.train.get_context().get_world_rank() == 0
+    def start(self, total_steps: int, epochs: int, first_epoch: int, rank: int) -> None:
+        """Called once per attempt, before the first step (`first_epoch` > 0 after a restore);
+        only `rank` 0 reports."""
+        self._on = self.board is not None and rank == 0
         self._per_epoch = max(1, total_steps // max(epochs, 1))
         first = first_epoch * self._per_epoch
         t = time.time()
@@ -132,14 +132,14 @@ class Display:
         self._drawn = 0
         self._last_plain = 0.0
         self._pending = ""
-        self._real: TextIO | None = None
+        self._saved: TextIO | None = None  # sys.stdout while ours stands in
 
     # -- lifecycle -------------------------------------------------------------------------
     def __enter__(self) -> Display:
         global _current
         _current = self
         if self.tty:  # other prints go above the block
-            self._real, sys.stdout = sys.stdout, _Above(self)  # type: ignore[assignment]
+            self._saved, sys.stdout = sys.stdout, _Above(self)  # type: ignore[assignment]
         self._thread = threading.Thread(target=self._loop, name="progress", daemon=True)
         self._thread.start()
         return self
@@ -151,8 +151,8 @@ class Display:
             self._thread.join(timeout=5)
         with self._lock:
             self._erase()
-            if self._real is not None:
-                sys.stdout = self._real
+            if self._saved is not None:
+                sys.stdout = self._saved
         _current = None
 
     @contextmanager
@@ -166,12 +166,12 @@ class Display:
             yield
         finally:
             with self._lock:
-                if self.tty:  # the block's last state stays on screen
-                    now = time.time()
-                    for model, row in self._rows.items():
-                        self.note("  " + model_line(model, row, now))
-                took = clock(time.monotonic() - self._stage_t0)
+                now, took = time.time(), clock(time.monotonic() - self._stage_t0)
+                # on a terminal the block's last state stays on screen, as plain lines
+                final = [f"  {model_line(m, r, now)}" for m, r in self._rows.items()]
                 self._stage, self._rows = "", {}
+                for line in final if self.tty else []:
+                    self.note(line)
                 self.note(f"[{name}] done in {took}")
 
     # -- what the trainers tell it -----------------------------------------------------------
@@ -210,7 +210,7 @@ class Display:
         """Prints a line (above the live block on a terminal)."""
         with self._lock:
             self._erase()
-            print(line, file=self._real or self.out, flush=True)
+            print(line, file=self.out, flush=True)
             self._draw()
 
     # -- drawing -----------------------------------------------------------------------------
@@ -247,15 +247,13 @@ class Display:
             return
         width = max(20, shutil.get_terminal_size().columns - 1)
         lines = [ln[:width] for ln in self._lines()]
-        out = self._real or self.out
-        out.write("".join(f"{ln}\n" for ln in lines))
-        out.flush()
+        self.out.write("".join(f"{ln}\n" for ln in lines))
+        self.out.flush()
         self._drawn = len(lines)
 
     def _erase(self) -> None:
         if self.tty and self._drawn:
-            out = self._real or self.out
-            out.write(_CLEAR_BLOCK.format(n=self._drawn))
+            self.out.write(_CLEAR_BLOCK.format(n=self._drawn))
             self._drawn = 0
 
     def _loop(self) -> None:
@@ -278,8 +276,7 @@ class Display:
                 return
             done, _, self._pending = self._pending.rpartition("\n")
             self._erase()
-            out = self._real or self.out
-            out.write(done + "\n")
+            self.out.write(done + "\n")
             self._draw()
 
 
@@ -294,7 +291,7 @@ class _Above:
         return len(text)
 
     def flush(self) -> None:
-        (self._display._real or sys.__stdout__).flush()
+        self._display.out.flush()
 
     def isatty(self) -> bool:
         return True

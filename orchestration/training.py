@@ -162,7 +162,7 @@ def train_loop(config: dict[str, Any]) -> None:
         seconds = state.get("train_seconds", 0.0)
 
     rank = ray.train.get_context().get_world_rank()
-    job.progress.start(total_steps, job.epochs, start)
+    job.progress.start(total_steps, job.epochs, start, rank)
     if rank == 0 and job.run is not None:
         job.run.log_params({"train_steps": total_steps})
     for epoch in range(start, job.epochs):
