@@ -21,7 +21,8 @@ os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.1")
 
 import ray
 
-from orchestration.config import load
+from orchestration import cluster
+from orchestration.config import RayConfig, load
 from orchestration.ensemble import build_targets
 from orchestration.prepare import prepare
 from orchestration.run import data_dir
@@ -67,7 +68,7 @@ def main() -> None:
     cfg = load(base)
     manifest = prepare(cfg, data_dir(cfg))
     t0 = time.perf_counter()
-    ray.init(num_cpus=2, include_dashboard=False)
+    cluster.start(RayConfig(num_cpus=2))
     ray_start = time.perf_counter() - t0
     tracker = Tracker(cfg.mlflow.tracking_uri, "bench", "bench", {}, {})
 

@@ -24,7 +24,9 @@ import tempfile
 import time
 from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from orchestration.config import RayConfig, samples_dir
+
+SHARED = Path(samples_dir())
 REPO = Path(__file__).resolve().parents[1]
 _RECORDS = 12  # scenarios per replicated WOMD file
 
@@ -103,11 +105,10 @@ def _replicate(name: str, copies: int, into: Path) -> Path:
 
 def _timed_prepare(name: str, root: str, workers: int, out: str) -> None:
     """Runs in a fresh process: warm up the workers, then time one prepare."""
-    import ray
-
+    from orchestration import cluster
     from orchestration.prepare import prepare
 
-    ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    cluster.start(RayConfig(num_cpus=workers))
     warm = Path(out) / "warm-input"  # a few replicas: enough tasks to start every worker
     warm.mkdir(parents=True)
     for entry in sorted(Path(root).iterdir())[: 4 * workers]:

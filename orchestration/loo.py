@@ -90,8 +90,9 @@ def loo(cfg: Config) -> dict[str, Any]:
     title = f"Average over {len(per_scene)} held-out scenes ({cfg.eval.split})"
     parts.append(report.markdown(mean, title))
     table = "\n\n".join(parts)
-    tracker = Tracker(uri, cfg.mlflow.experiment, f"loo-K={cfg.K}-{fingerprint(to_dict(cfg))}",
-                      to_dict(cfg), {"K": str(cfg.K), "stage": "loo"})  # fmt: skip
+    key = fingerprint(to_dict(cfg))  # an identical rerun finds its run again
+    tracker = Tracker(uri, cfg.mlflow.experiment, f"loo-K={cfg.K}-{key}", to_dict(cfg),
+                      {"K": str(cfg.K), "stage": "loo"}, key=f"loo-{key}")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         name = f"loo-{cfg.eval.split}.md"

@@ -275,7 +275,7 @@ def _run(cfg: Config, display: Display) -> dict[str, Any]:
 
 def _job(cfg: Config) -> None:
     done = run(cfg)
-    print(f"\nResults on val (K={cfg.K}, {cfg.data.name}; {done['seconds']:.0f} s):\n")
+    print(f"\nResults on {cfg.eval.split} (K={cfg.K}, {cfg.data.name}; {done['seconds']:.0f} s):\n")
     print(done["table"])
     print(
         f"\nMLflow: mlflow ui --backend-store-uri {done['tracking_uri']}  "
