@@ -1,4 +1,4 @@
-"""Trained models as MLflow models (the student also in the model registry).
+"""Trained models as MLflow models (the main students also in the model registry).
 
 What is logged: the `Wayformer` itself, with MLflow's pytorch flavour (pickled, so loading needs
 this package importable, as our checkpoints do). `mlflow.pytorch.load_model(uri)` gives that
@@ -7,20 +7,30 @@ and returns a `TrajectoryMixture`. The signature names those inputs and the mixt
 tensors (`logits [B, N]`, `mean [B, N, T, 2]`, `log_std [B, N, T, 2]`); the input example is two
 val examples. The `python_function` flavour MLflow adds to every pytorch model takes a single
 tensor and cannot call this model: use the pytorch flavour.
+
+Why not `mlflow.pytorch.log_model`: it works on MLflow's process-wide state (the global tracking
+URI and active experiment, which it reads and `set_*` also writes into the environment), while
+several driver threads log models of the same run at once and a later pipeline of the same
+process may use another store. So the same steps go through a client bound to the run's store:
+a logged model in the run's experiment, `mlflow.pytorch.save_model` into a temp folder, its
+artifacts, the run's output, and a model version.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
-from contextlib import contextmanager
+import tempfile
+import threading
+from pathlib import Path
 
-import mlflow
 import mlflow.pytorch
 import numpy as np
 import ray.train
 import torch
-from mlflow.models import infer_signature
+from mlflow.entities import LoggedModelOutput, LoggedModelStatus
+from mlflow.exceptions import MlflowException
+from mlflow.models import Model, infer_signature
+from mlflow.protos.databricks_pb2 import RESOURCE_ALREADY_EXISTS, ErrorCode
 
 from models.wayformer import INPUT_KEYS
 from orchestration import checkpoints
@@ -29,44 +39,26 @@ from scenes.shards import collate, read_shard
 
 EXAMPLE_ROWS = 2
 _REQUIREMENTS = [f"torch=={torch.__version__.split('+')[0]}", f"numpy=={np.__version__}"]
+# Model versions are numbered by the store: two threads registering at once would collide.
+_REGISTRY = threading.Lock()
 
 
 def example(val_paths: list[str]) -> dict[str, np.ndarray]:
     """The first val examples' model inputs, in the dtypes the model takes."""
     batch = read_shard(val_paths[0], list(INPUT_KEYS))
-    return {
-        k: v.numpy() for k, v in collate({k: v[:EXAMPLE_ROWS] for k, v in batch.items()}).items()
-    }
+    first = collate({k: v[:EXAMPLE_ROWS] for k, v in batch.items()})
+    return {k: v.numpy() for k, v in first.items()}
 
 
-# MLflow warnings about choices made here on purpose, once per logged model: the pyfunc flavour
-# cannot serve the input example (see the module docstring), and pickle runs code on load (as
-# any pickled torch module does). Every other MLflow warning passes.
-_EXPECTED = {
-    "mlflow.models.model": "Failed to validate serving input example",
-    "mlflow.pytorch": "Saving pytorch model by Pickle",
-}
-
-
-class _Expected(logging.Filter):
-    def __init__(self, prefix: str) -> None:
-        super().__init__()
-        self.prefix = prefix
+class _NoPickleWarning(logging.Filter):
+    """MLflow warns, once per model, that pickle runs code on load, as any pickled torch module
+    does: the choice is made on purpose (torch.export takes tensors, not a dict batch)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not record.getMessage().startswith(self.prefix)
+        return not record.getMessage().startswith("Saving pytorch model by Pickle")
 
 
-@contextmanager
-def _without_expected_warnings() -> Iterator[None]:
-    filters = [(logging.getLogger(name), _Expected(text)) for name, text in _EXPECTED.items()]
-    for logger, f in filters:
-        logger.addFilter(f)
-    try:
-        yield
-    finally:
-        for logger, f in filters:
-            logger.removeFilter(f)
+logging.getLogger("mlflow.pytorch").addFilter(_NoPickleWarning())
 
 
 def log_model(
@@ -82,19 +74,39 @@ def log_model(
     with torch.no_grad():
         out = model({k: torch.from_numpy(v) for k, v in inputs.items()})
     outputs = {"logits": out.logits, "mean": out.mean, "log_std": out.log_std}
-    # Model.log reads the global tracking URI and experiment (not the run's: without them the
-    # model lands in experiment 0 under ./mlruns); they are the same for every model of a run.
-    mlflow.set_tracking_uri(ref.tracking_uri)
-    mlflow.set_experiment(experiment_id=experiment_id)
-    with _without_expected_warnings():
-        info = mlflow.pytorch.log_model(
+    client = ref.client()
+    logged = client.create_logged_model(experiment_id, name="model", source_run_id=ref.run_id)
+    mlmodel = Model(
+        artifact_path=logged.artifact_location,
+        model_uuid=logged.model_id,
+        run_id=ref.run_id,
+        model_id=logged.model_id,
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "model"
+        mlflow.pytorch.save_model(
             model,
-            name="model",
-            run_id=ref.run_id,
+            str(path),
+            mlflow_model=mlmodel,
             signature=infer_signature(inputs, {k: v.numpy() for k, v in outputs.items()}),
             input_example=inputs,
-            serialization_format="pickle",  # torch.export takes tensors, not a dict batch
             pip_requirements=_REQUIREMENTS,
-            registered_model_name=register or None,
+            serialization_format="pickle",
         )
-    return info.model_uri
+        client.log_model_artifacts(logged.model_id, str(path))
+    client.finalize_logged_model(logged.model_id, LoggedModelStatus.READY)
+    client.log_outputs(ref.run_id, [LoggedModelOutput(logged.model_id, step=0)])
+    uri = f"models:/{logged.model_id}"
+    if register:
+        with _REGISTRY:
+            try:
+                client.create_registered_model(register)
+            except MlflowException as err:
+                if err.error_code != ErrorCode.Name(RESOURCE_ALREADY_EXISTS):
+                    raise
+            # the storage location, not `models:/<id>`: a sqlite registry would look that URI up
+            # in the process-wide tracking store (MLflow 3.18), not in this client's
+            client.create_model_version(
+                register, logged.artifact_location, run_id=ref.run_id, model_id=logged.model_id
+            )
+    return uri

@@ -162,8 +162,10 @@ class Display:
             self._stage, self._stage_t0, self._rows = name, time.monotonic(), {}
             self._last_plain = self._stage_t0
             self.note(f"[{name}] ...")
+        ended = "failed after"
         try:
             yield
+            ended = "done in"
         finally:
             with self._lock:
                 now, took = time.time(), clock(time.monotonic() - self._stage_t0)
@@ -172,7 +174,7 @@ class Display:
                 self._stage, self._rows = "", {}
                 for line in final if self.tty else []:
                     self.note(line)
-                self.note(f"[{name}] done in {took}")
+                self.note(f"[{name}] {ended} {took}")
 
     # -- what the trainers tell it -----------------------------------------------------------
     def queued(self, name: str) -> None:

@@ -90,6 +90,7 @@ def _log_runs(
     how = {
         "eval": {k: v for k, v in asdict(cfg.eval).items() if k != "figures"},
         "data": manifest["fingerprint"],
+        "output": cfg.output,  # another output trains its own teachers
     }
     runs = {}
     for group, metrics in report.summarise(results).items():

@@ -29,7 +29,7 @@ from ray.train.torch import TorchTrainer
 
 from models.presets import PRESETS, WayformerConfig
 from orchestration import mlmodels, progress
-from orchestration.config import TrainConfig
+from orchestration.config import TrainConfig, fingerprint
 from orchestration.tracking import DataInput, RunRef, Tracker
 from orchestration.training import TrainJob, train_loop
 from scenes.shards import read_json, write_json
@@ -138,7 +138,10 @@ def _fit(launch: Launch, train: TrainConfig, output: str, tracker: Tracker) -> T
     display = progress.current()
     record_path = f"{output}/models/{launch.key}.json"
     record = read_json(record_path)
-    ref, created = tracker.run(launch.name, launch.stage, launch.key, _params(launch), launch.tags)
+    # one MLflow run per model record: the same training in another output is another model
+    tags = {**launch.tags, "train_key": launch.key}
+    key = fingerprint({"record": record_path})
+    ref, created = tracker.run(launch.name, launch.stage, key, _params(launch), tags)
     if created:
         tracker.log_inputs(ref, _inputs(launch))
     if record is not None:
@@ -177,7 +180,7 @@ def _fit(launch: Launch, train: TrainConfig, output: str, tracker: Tracker) -> T
         tracker.finish(ref, "FAILED")
         raise
     metrics = {k: float(v) for k, v in result.metrics.items() if isinstance(v, int | float)}
-    ref.log_params({"checkpoint": result.checkpoint.path})
+    tracker.log_new(ref, {}, {"checkpoint": result.checkpoint.path})  # a resumed run may have it
     trained = Trained(launch.name, launch.key, result.checkpoint.path, metrics, ref.run_id)
     write_json({k: v for k, v in asdict(trained).items() if k != "reused"}, record_path)
     _log_model(tracker, ref, launch, trained.checkpoint)

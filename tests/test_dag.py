@@ -2,11 +2,11 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
 
-import mlflow
 import mlflow.pytorch
 import numpy as np
 import pyarrow.parquet as pq
@@ -184,7 +184,7 @@ def test_mlflow_run_tree(first, mlflow_server):
     assert {"results.md", "results.csv", "scaling.png", "tau.png", "scenes.png"} <= artifacts
 
 
-def test_registered_student_predicts_as_its_checkpoint(first, mlflow_server):
+def test_registered_student_predicts_as_its_checkpoint(first, mlflow_server, monkeypatch):
     overrides, done = first
     (student,) = [s for s in done["students"] if s.name == "student-K=2#0"]
     client = MlflowClient(tracking_uri=mlflow_server)
@@ -193,7 +193,7 @@ def test_registered_student_predicts_as_its_checkpoint(first, mlflow_server):
         for v in client.search_model_versions("name = 'dag-test-student'")
         if v.run_id == student.run_id
     ]
-    mlflow.set_tracking_uri(mlflow_server)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server)  # where load_model looks
     logged = mlflow.pytorch.load_model(f"models:/dag-test-student/{version.version}")
     cfg = load(overrides)
     (val,) = Path(data_dir(cfg), "val").glob("shard-*.parquet")
@@ -271,8 +271,10 @@ def test_bad_config_exits_2_before_ray_starts(override, key, tmp_path):
     extra = ["ensemble.num_modes=8"] if "one_to_one" in override else []
     output = [] if override.startswith("output=") else [f"output={tmp_path}"]
     args = [*output, *override.split(), *extra]
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}  # no default
     proc = subprocess.run(
         [sys.executable, "-m", "orchestration.run", *args],
+        env=env,
         capture_output=True,
         text=True,
         timeout=120,
