@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from models.physics import Anchors, ConstantVelocity, VelocityFan
-from orchestration import checkpoints
+from orchestration import checkpoints, progress
 from orchestration.config import Config, fingerprint
 from orchestration.teachers import data_stats
 from orchestration.tracking import Tracker
@@ -44,7 +44,11 @@ def fit_models(
     if cfg.eval.best_of > n:
         pairs = fan_of(stats, cfg.eval.best_of)
         out[f"cv-fan-{cfg.eval.best_of}#0"] = VelocityFan.fit(train, pairs, t, dt)
-    out["anchors#0"] = Anchors.fit(train, n, seed=cfg.seed)
+    full = int(train["fut_valid"].all(-1).sum())
+    if full >= n:
+        out["anchors#0"] = Anchors.fit(train, n, seed=cfg.seed)
+    else:  # a handful of sample scenes: k-means of fewer futures than modes means nothing
+        progress.current().note(f"physics: no anchors ({full} fully observed train futures < {n})")
     return out
 
 
@@ -80,8 +84,10 @@ def fit_physics(cfg: Config, manifest: dict[str, Any], tracker: Tracker) -> list
         write_json(record, f"{folder}/record.json")
     out = []
     for name, path in record.items():
-        ref = tracker.child(name, "physics", key=key)
-        tracker.client.log_param(ref.run_id, "checkpoint", path)
-        tracker.finish(ref)
+        # one run per fitted model, found again by its checkpoint (as trained models are)
+        ref, created = tracker.run(name, "physics", fingerprint({"record": path}))
+        if created:
+            ref.log_params({"checkpoint": path, "kind": checkpoints.spec(path)["kind"]})
+            tracker.finish(ref)
         out.append(Trained(name, f"{key}-{name}", path, {}, ref.run_id))
     return out

@@ -33,6 +33,7 @@ from models.mixture import TrajectoryMixture
 from models.presets import WayformerConfig
 from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
+from orchestration.progress import Progress
 from orchestration.tracking import RunRef
 from scenes.schema import SceneSizes
 from scenes.shards import collate, iter_batches
@@ -61,6 +62,7 @@ class TrainJob:
         eval_modes: Modes the val minADE/minFDE read (aggregated down to).
         loss: The distillation loss (distill only).
         run: MLflow run to log per-epoch metrics into (rank 0).
+        progress: Where rank 0 reports steps, loss and val minADE for the live display.
         fail_marker: If set, the first attempt dies at `fail_epoch` and leaves this file.
         fail_epoch: See fail_marker.
     """
@@ -84,6 +86,7 @@ class TrainJob:
     train_paths: list[str] = field(default_factory=list)
     loss: LossConfig | None = None
     run: RunRef | None = None
+    progress: Progress = field(default_factory=Progress)
     fail_marker: str = ""
     fail_epoch: int = -1
 
@@ -199,6 +202,9 @@ def train_loop(config: dict[str, Any]) -> None:
         seconds = state.get("train_seconds", 0.0)
 
     rank = ray.train.get_context().get_world_rank()
+    job.progress.start(total_steps, job.epochs, start, rank)
+    if rank == 0 and job.run is not None:
+        job.run.log_params({"train_steps": total_steps})
     for epoch in range(start, job.epochs):
         if job.fail_marker and epoch == job.fail_epoch and not os.path.exists(job.fail_marker):
             Path(job.fail_marker).write_text(f"worker died during epoch {epoch}\n")
@@ -211,6 +217,7 @@ def train_loop(config: dict[str, Any]) -> None:
             batch = {k: v.to(device) for k, v in batch.items()}
             total += step(model, _loss(model, batch, job), opt, schedule, job.grad_clip)
             steps += 1
+            job.progress.step(epoch, steps, total / steps)
         seconds += time.perf_counter() - t0
         # train_seconds: time inside epochs, summed over attempts (the rest is Ray's overhead)
         metrics = {
@@ -224,6 +231,7 @@ def train_loop(config: dict[str, Any]) -> None:
             if rank == 0:
                 val = iter_batches(job.val_paths, job.batch_size, [*INPUT_KEYS, *TARGET_KEYS])
                 metrics.update(validate(model, val, job.eval_modes, job.val_examples, device))
+                job.progress.epoch(epoch, metrics)
                 state = {
                     "optimizer": opt.state_dict(),
                     "schedule": schedule.state_dict(),
