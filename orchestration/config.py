@@ -296,7 +296,7 @@ class ExportSettings:
 
     models: list[str] = field(default_factory=list)  # names as in results.csv (teacher#0,
     # baseline#0, ...); empty: the main student
-    tolerance: float = 1e-4  # largest abs gap of an export's outputs to the eager model's
+    tolerance: float = 1e-4  # largest gap of an export's outputs to the eager model's, relative
     batch_sizes: list[int] = field(default_factory=lambda: [1, 32])  # latency batch sizes
     warmup: int = 10  # untimed calls before each latency measurement
     repeats: int = 50  # timed calls; the table shows their median

@@ -13,8 +13,9 @@ its child run, and the scores in `<output>/results/results.csv`. Per model it wr
 
 (`#` in a name becomes `-`). Both capture the whole `Wayformer.forward`, so whatever it does to
 its inputs and outputs is inside the graph. Each export is checked on every batch of
-`eval.split` against the eager model: the largest absolute output gap is printed, and above
-`export.tolerance` the export fails with one line (exit code 2) and leaves nothing in export/.
+`eval.split` against the eager model: the largest output gap (relative to the output's
+magnitude) is printed, and above `export.tolerance` the export fails with one line (exit
+code 2) and leaves nothing in export/.
 onnxruntime's outputs, fed by input name, are scored as stage 5 scores the model (reduced to
 `eval.num_modes` modes, minADE) and must give results.csv's minADE. Then the latency of eager
 torch, the exported program and onnxruntime (orchestration/latency.py) goes to
@@ -158,7 +159,8 @@ class Check:
     """How close the exports came to the eager model on a split."""
 
     examples: int
-    gaps: dict[str, float]  # export runtime -> largest abs gap over the three outputs
+    gaps: dict[str, float]  # export runtime -> largest gap over the three outputs, relative
+    # to each output's largest magnitude (or absolute, where that is below 1)
     scores: dict[str, float]  # runtime -> mean of the per-example score (minADE)
 
 
@@ -177,7 +179,9 @@ def compare(
         outputs = {r: run(batch) for r, run in runners.items()}
         for r in exports:
             for got, want in zip(outputs[r], outputs["eager"], strict=True):
-                gap = float((got - want).abs().max())
+                # relative to the output's magnitude: means are metres (tens to hundreds),
+                # where float32 reordering alone moves the last digits by ~1e-5 m
+                gap = float((got - want).abs().max() / want.abs().max().clamp(min=1.0))
                 gaps[r] = gap if math.isnan(gap) else max(gaps[r], gap)  # a NaN sticks
         for r, out in outputs.items():
             scores[r].append(score(out, batch).double().numpy())
@@ -222,7 +226,7 @@ def export_checked(
         write(name, model, next(batches()), folder)
         check = compare(runtimes(model, folder, name)(latency.all_threads()), batches, score)
         gaps = ", ".join(f"{r} {g:.3g}" for r, g in check.gaps.items())
-        print(f"{name}: largest abs gap to eager on {check.examples} examples: {gaps}")
+        print(f"{name}: largest relative gap to eager on {check.examples} examples: {gaps}")
         for r, gap in check.gaps.items():
             if not gap <= tolerance:  # NaN fails too
                 raise ExportError(

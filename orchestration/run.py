@@ -155,14 +155,13 @@ def _write_results(cfg: Config, tracker: Tracker, results: Results, folder: Path
 def _group_params(cfg: Config, group: list[Reading], rel_flops: float) -> dict[str, Any]:
     """What tells an ensemble reading from the others (its replicas differ by teachers only)."""
     r = group[0]
-    scored = cfg.model.num_modes * len(r.members) if r.method == "all" else cfg.eval.num_modes
+    how = r.reduction
+    scored = cfg.model.num_modes * len(r.members) if how.method == "all" else cfg.eval.num_modes
     return {
         "K": len(r.members),
         "tau": r.tau,
         "M_T": scored,
-        "method": r.method,
-        "threshold": r.threshold,
-        "iterations": r.iterations,
+        **{f"reduction.{k}": v for k, v in asdict(how).items()},
         "sweep": r.sweep,
         "model": model_preset(cfg.model),
         "rel-FLOPs": rel_flops,

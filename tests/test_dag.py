@@ -119,8 +119,10 @@ def test_every_stage_leaves_its_output(first):
     assert res["ensemble-K=2#0"]["rel-FLOPs"] == 2.0 and res["teacher#0"]["rel-FLOPs"] == 1.0
     # a subset of one teacher at tau 1 is that teacher
     assert res["ensemble-K=1#1"]["minADE"] == pytest.approx(res["teacher#1"]["minADE"], abs=1e-6)
-    # all K*N modes are more guesses than 6 aggregated ones: never a worse minimum
-    assert res["ensemble-all#0"]["minADE"] <= res["ensemble-K=2#0"]["minADE"] + 1e-6
+    # all K*N modes hold every teacher's modes: never a worse minimum than a teacher's (the
+    # aggregated 6 can be better still: k-means moves them to the middle of their clusters)
+    for t in ("teacher#0", "teacher#1"):
+        assert res["ensemble-all#0"]["minADE"] <= res[t]["minADE"] + 1e-6
     md = (out / "results" / "results.md").read_text()
     assert md.startswith("**Scaling**")
     for title in ("Temperature", "DistillNLL", "Mapping", "Aggregation"):
