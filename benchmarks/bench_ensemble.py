@@ -14,11 +14,13 @@ import argparse
 
 import torch
 
+from benchmarks.timing import timed
 from models.ensemble import Ensemble
 from models.presets import get_preset
 from models.wayformer import Wayformer
+from scenes.random_examples import random_batch
 from scenes.schema import SceneSizes
-from tests.helpers_models import random_batch, timed
+from scenes.stats import compute
 
 SIZES = SceneSizes(11, 80, 32, 96, 16, 8)
 
@@ -32,7 +34,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(2)
     torch.manual_seed(0)
-    members = [Wayformer(get_preset(args.preset), SIZES).eval() for _ in range(args.k)]
+    stats = compute([random_batch(SIZES, 256)], dt=0.1)  # scales of the benchmark's own data
+    members = [Wayformer(get_preset(args.preset), SIZES, stats).eval() for _ in range(args.k)]
     stacked, looped = Ensemble(members, stack=True), Ensemble(members, stack=False)
     print(f"K={args.k} x {args.preset}, sizes {SIZES}, no_grad, 2 threads")
     print(

@@ -15,12 +15,14 @@ import argparse
 
 import torch
 
+from benchmarks.timing import timed
 from losses.groundtruth import groundtruth_loss
 from models.flops import forward_flops
 from models.presets import PRESETS
 from models.wayformer import Wayformer
+from scenes.random_examples import random_batch
 from scenes.schema import SceneSizes
-from tests.helpers_models import random_batch, timed
+from scenes.stats import compute
 
 SIZES = SceneSizes(11, 80, 32, 96, 16, 8)
 LARGE = {"paper_teacher", "paper_student"}
@@ -40,8 +42,9 @@ def main() -> None:
         f"{'ex/s wall':>10} {'ex/s cpu':>9} {'GFLOP/s':>8}"
     )
     ref = None
+    stats = compute([random_batch(SIZES, 256)], dt=0.1)  # scales of the benchmark's own data
     for name, cfg in PRESETS.items():
-        model = Wayformer(cfg, SIZES).train()
+        model = Wayformer(cfg, SIZES, stats).train()
         b = args.large_batch if name in LARGE else args.batch
         batch = random_batch(SIZES, b)
         flops = forward_flops(model, batch)

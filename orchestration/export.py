@@ -160,7 +160,8 @@ class Check:
 
     examples: int
     gaps: dict[str, float]  # export runtime -> largest gap over the three outputs, relative
-    # to each output's largest magnitude (or absolute, where that is below 1)
+    # to each output's largest magnitude (or absolute, where that is below 1): the check
+    abs_gaps: dict[str, float]  # runtime -> largest absolute gap (printed)
     scores: dict[str, float]  # runtime -> mean of the per-example score (minADE)
 
 
@@ -172,7 +173,7 @@ def compare(
 ) -> Check:
     """Runs every runtime on every batch: the exports' gaps to `eager`, and each one's score."""
     exports = [r for r in runners if r != "eager"]
-    gaps = dict.fromkeys(exports, 0.0)
+    gaps, abs_gaps = dict.fromkeys(exports, 0.0), dict.fromkeys(exports, 0.0)
     scores: dict[str, list[np.ndarray]] = {r: [] for r in runners}
     examples = 0
     for batch in batches():
@@ -181,13 +182,15 @@ def compare(
             for got, want in zip(outputs[r], outputs["eager"], strict=True):
                 # relative to the output's magnitude: means are metres (tens to hundreds),
                 # where float32 reordering alone moves the last digits by ~1e-5 m
-                gap = float((got - want).abs().max() / want.abs().max().clamp(min=1.0))
+                diff = float((got - want).abs().max())
+                gap = diff / max(float(want.abs().max()), 1.0)
                 gaps[r] = gap if math.isnan(gap) else max(gaps[r], gap)  # a NaN sticks
+                abs_gaps[r] = diff if math.isnan(diff) else max(abs_gaps[r], diff)
         for r, out in outputs.items():
             scores[r].append(score(out, batch).double().numpy())
         examples += len(batch["hist_xy"])
     means = {r: float(np.nanmean(np.concatenate(s))) for r, s in scores.items()}
-    return Check(examples, gaps, means)
+    return Check(examples, gaps, abs_gaps, means)
 
 
 def min_ade_scorer(cfg: Config) -> Callable[[Outputs, Mapping[str, torch.Tensor]], torch.Tensor]:
@@ -225,8 +228,10 @@ def export_checked(
         folder = Path(tmp)
         write(name, model, next(batches()), folder)
         check = compare(runtimes(model, folder, name)(latency.all_threads()), batches, score)
-        gaps = ", ".join(f"{r} {g:.3g}" for r, g in check.gaps.items())
-        print(f"{name}: largest relative gap to eager on {check.examples} examples: {gaps}")
+        gaps = ", ".join(
+            f"{r} {check.abs_gaps[r]:.3g} (relative {g:.3g})" for r, g in check.gaps.items()
+        )
+        print(f"{name}: largest abs gap to eager on {check.examples} examples: {gaps}")
         for r, gap in check.gaps.items():
             if not gap <= tolerance:  # NaN fails too
                 raise ExportError(

@@ -87,7 +87,9 @@ def fit_physics(cfg: Config, manifest: dict[str, Any], tracker: Tracker) -> list
         # one run per fitted model, found again by its checkpoint (as trained models are)
         ref, created = tracker.run(name, "physics", fingerprint({"record": path}))
         if created:
-            ref.log_params({"checkpoint": path, "kind": checkpoints.spec(path)["kind"]})
+            spec = checkpoints.spec(path)
+            modes = spec["args"].get("num_modes", 1)  # constant velocity: one line
+            ref.log_params({"model": spec["kind"], "num_modes": modes, "checkpoint": path})
             tracker.finish(ref)
         out.append(Trained(name, f"{key}-{name}", path, {}, ref.run_id))
     return out

@@ -6,7 +6,8 @@
 Stages (docs/design.md), each keyed by the hash of what produced it, so a rerun recomputes
 nothing completed and `K=24` after `K=20` trains 4 teachers:
   1. prepare   raw scenarios -> example shards
-  2. teachers  K Wayformers (and the student-sized GT baseline) in parallel, Ray Train
+  2. teachers  K Wayformers in parallel, Ray Train (the student-sized GT-only baselines fill
+               the last round's free slots, else train beside the students)
   3. ensemble  tempered, weighted, aggregated teacher mixtures -> distillation shards, Ray Data
                (one pass per distinct target set of the students below)
   4. students  L_DistillNLL + w_gt L_gt on the distillation shards, Ray Train: the main students
@@ -36,9 +37,9 @@ from orchestration.progress import Display
 from orchestration.report import Results
 from orchestration.student import build_all, train_students
 from orchestration.study import Reading, group_of, main_student, readings, students
-from orchestration.teachers import train_teachers
+from orchestration.teachers import baseline_launches, train_teachers
 from orchestration.tracking import DataInput, Tracker, resolve_uri
-from orchestration.trainers import Trained, model_preset
+from orchestration.trainers import Trained, model_preset, parallel_slots
 from scenes.shards import filesystem, read_json, write_json
 
 
@@ -246,13 +247,18 @@ def _run(cfg: Config, display: Display) -> dict[str, Any]:
         tracker.log_inputs(tracker.parent, inputs)
     try:
         physics = fit_physics(cfg, manifest, tracker)
+        # The GT baselines need no targets: they fill the teachers' last round where it has
+        # free slots, and train beside the students otherwise (K=4 on 2 slots: a round saved).
+        gt_only = baseline_launches(cfg, manifest)
+        early = (-cfg.K) % parallel_slots(cfg.train)
         with display.stage("2/5 teachers"):
-            teachers, baselines = train_teachers(cfg, manifest, tracker)
+            teachers, first = train_teachers(cfg, manifest, tracker, gt_only[:early])
         plans = students(cfg)
         with display.stage("3/5 ensemble"):
             targets = build_all(cfg, manifest, teachers, plans)
         with display.stage("4/5 students"):
-            pupils = train_students(cfg, manifest, plans, targets, tracker)
+            pupils, rest = train_students(cfg, manifest, plans, targets, tracker, gt_only[early:])
+        baselines = [*first, *rest]
         with display.stage("5/5 evaluate"):
             models = [*physics, *baselines, *pupils]
             results = _evaluate(cfg, manifest, teachers, models)

@@ -6,6 +6,7 @@ Ray Data pass per distinct key, then all students train in one parallel pool."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, replace
 from typing import Any
 
@@ -93,7 +94,14 @@ def train_students(
     plans: list[StudentPlan],
     targets: dict[str, dict[str, Any]],
     tracker: Tracker,
-) -> list[Trained]:
-    """Distills (or reuses) every student of `plans` on its targets, all in one parallel pool."""
+    alongside: Sequence[Launch] = (),
+) -> tuple[list[Trained], list[Trained]]:
+    """Distills (or reuses) every student of `plans` on its targets, and trains `alongside`
+    (e.g. baselines), all in one parallel pool.
+
+    Returns:
+        The students in plan order, and what was trained alongside, in its order.
+    """
     launches = [_launch(cfg, manifest, plan, targets[plan.name]) for plan in plans]
-    return fit_all(launches, cfg.train, cfg.output, tracker)
+    done = fit_all([*launches, *alongside], cfg.train, cfg.output, tracker)
+    return done[: len(launches)], done[len(launches) :]

@@ -1,10 +1,11 @@
-"""Stage 2, teachers: K independent Wayformers (different seeds) trained in parallel by Ray Train,
-plus the GT-only baseline of the student's architecture (one per `scaling.seeds`), so the
+"""Stage 2, teachers: K independent Wayformers (different seeds) trained in parallel by Ray Train;
+and the GT-only baselines of the student's architecture (one per `scaling.seeds`), so the
 comparison the paper makes (student vs the same architecture trained without distillation) is
-always there."""
+always there. The baselines need no targets: run.py trains them in whichever pool has room."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict
 from typing import Any
 
@@ -82,13 +83,28 @@ def gt_job(cfg: Config, manifest: dict[str, Any], model: WayformerConfig, seed: 
     )
 
 
+def baseline_launches(cfg: Config, manifest: dict[str, Any]) -> list[Launch]:
+    """The GT-only baselines of the student's architecture, one per `scaling.seeds`.
+
+    A baseline shares the student's architecture and seed, hence its initialisation: the
+    student-vs-baseline comparison then isolates the loss. It does not depend on K.
+    """
+    out = []
+    for r in range(cfg.scaling.seeds):
+        seed = cfg.seed + r
+        key = train_key(cfg, "baseline", manifest["fingerprint"], cfg.student, seed)
+        job = gt_job(cfg, manifest, cfg.student, seed)
+        out.append(Launch(f"baseline#{r}", key, job, "baseline", {"seed": seed}))
+    return out
+
+
 def train_teachers(
-    cfg: Config, manifest: dict[str, Any], tracker: Tracker
+    cfg: Config, manifest: dict[str, Any], tracker: Tracker, alongside: Sequence[Launch] = ()
 ) -> tuple[list[Trained], list[Trained]]:
-    """Trains (or reuses) the K teachers and `scaling.seeds` baselines, all in one parallel pool.
+    """Trains (or reuses) the K teachers, and `alongside` (e.g. baselines) in the same pool.
 
     Returns:
-        The teachers in seed order, and the baselines in seed order.
+        The teachers in seed order, and what was trained alongside, in its order.
     """
     data_key = manifest["fingerprint"]
     launches = []
@@ -101,12 +117,5 @@ def train_teachers(
                 cfg.train.inject_failure_epoch,
             )
         launches.append(Launch(f"teacher#{i}", key, job, "teacher", {"seed": seed}))
-    # A baseline shares the student's architecture and seed, hence its initialisation: the
-    # student-vs-baseline comparison then isolates the loss. It does not depend on K.
-    for r in range(cfg.scaling.seeds):
-        seed = cfg.seed + r
-        key = train_key(cfg, "baseline", data_key, cfg.student, seed)
-        job = gt_job(cfg, manifest, cfg.student, seed)
-        launches.append(Launch(f"baseline#{r}", key, job, "baseline", {"seed": seed}))
-    done = fit_all(launches, cfg.train, cfg.output, tracker)
+    done = fit_all([*launches, *alongside], cfg.train, cfg.output, tracker)
     return done[: cfg.K], done[cfg.K :]

@@ -1,5 +1,6 @@
 """Test-wide settings (no network from Ray, quiet progress bars, quick Ray Train health checks)
-and fixtures: the data samples, a local Ray, a real `mlflow server`, free ports."""
+and fixtures: the data samples, a local Ray, a real `mlflow server`, free ports, and the one tiny
+study (a whole pipeline) that the DAG's and the export's tests read."""
 
 import os
 import signal
@@ -8,7 +9,9 @@ import sys
 import time
 import urllib.request
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -21,7 +24,8 @@ import ray
 
 from orchestration import cluster
 from orchestration.cluster import free_port
-from orchestration.config import SAMPLES_ENV, RayConfig, samples_dir
+from orchestration.config import SAMPLES_ENV, RayConfig, load, samples_dir
+from orchestration.run import run
 
 
 class Samples:
@@ -105,3 +109,54 @@ def mlflow_server(tmp_path_factory) -> Iterator[str]:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     log.close()
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Tests marked `last` change the tiny study's output (a rerun, K+1): they run after every
+    test that reads it, in their order."""
+    items.sort(key=lambda item: item.get_closest_marker("last") is not None)
+
+
+# A scaling study in miniature: every kind of student and ensemble reading once.
+STUDY = [
+    "scaling.seeds=2",
+    "scaling.subsets=2",
+    "distill.from_sizes=[1,2]",
+    "scaling.taus=[4]",
+    "scaling.w_vars=[0]",
+    "scaling.mappings=[6/6/1:1]",
+    "scaling.thresholds=[1.0]",
+]
+
+
+@dataclass
+class TinyStudy:
+    """A finished pipeline: `base` its overrides without the study's sweeps (`STUDY`)."""
+
+    base: list[str]
+    done: dict[str, Any]
+
+    @property
+    def overrides(self) -> list[str]:
+        return [*self.base, *STUDY]
+
+
+@pytest.fixture(scope="session")
+def tiny_study(tmp_path_factory, mlflow_server) -> Iterator[TinyStudy]:
+    """One tiny K=2 study on a real local Ray, tracked by the real `mlflow server`; its teachers
+    have 8 modes, more than `eval.num_modes` (6), so scoring or exporting one reduces them. One
+    per session: a pipeline costs minutes, most of them Ray Train's fixed cost per model."""
+    out = tmp_path_factory.mktemp("tiny-study")
+    base = [
+        "K=2",
+        "preset=tiny",
+        "model.num_modes=8",
+        f"output={out}",
+        f"mlflow.tracking_uri={mlflow_server}",
+        "mlflow.experiment=dag-test",
+    ]
+    started = ray.is_initialized()
+    done = run(load([*base, *STUDY]))
+    if not started:  # a module without a local Ray asked first: do not leave one behind
+        ray.shutdown()
+    yield TinyStudy(base, done)

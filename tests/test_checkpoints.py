@@ -7,12 +7,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers_models import SIZES, random_batch, stats
+from helpers_models import SIZES, stats
 
 from models.physics import Anchors, ConstantVelocity, VelocityFan
 from models.presets import get_preset
 from models.wayformer import Wayformer
 from orchestration import checkpoints
+from scenes.random_examples import random_batch
 
 S = SIZES["full"]
 

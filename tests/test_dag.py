@@ -28,32 +28,6 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("local_
 REPO = Path(__file__).resolve().parents[1]
 
 
-# A scaling study in miniature: every kind of student and ensemble reading once.
-STUDY = [
-    "scaling.seeds=2",
-    "scaling.subsets=2",
-    "distill.from_sizes=[1,2]",
-    "scaling.taus=[4]",
-    "scaling.w_vars=[0]",
-    "scaling.mappings=[6/6/1:1]",
-    "scaling.thresholds=[1.0]",
-]
-
-
-@pytest.fixture(scope="module")
-def first(tmp_path_factory, mlflow_server):
-    """One tiny K=2 study; later tests rerun it in the same output folder."""
-    out = tmp_path_factory.mktemp("dag")
-    overrides = [
-        "K=2",
-        "preset=tiny",
-        f"output={out}",
-        f"mlflow.tracking_uri={mlflow_server}",
-        "mlflow.experiment=dag-test",
-    ]
-    return overrides, run(load([*overrides, *STUDY]))
-
-
 STUDENTS = {
     "student-K=1#0",
     "student-K=1#1",
@@ -75,9 +49,9 @@ READINGS = {
 }
 
 
-def test_every_stage_leaves_its_output(first):
-    overrides, done = first
-    cfg = load(overrides)
+def test_every_stage_leaves_its_output(tiny_study):
+    done = tiny_study.done
+    cfg = load(tiny_study.overrides)
     out = Path(cfg.output)
     # 1. prepare: a manifest and both splits
     (manifest,) = out.glob("data/synthetic-*/manifest.json")
@@ -114,7 +88,7 @@ def test_every_stage_leaves_its_output(first):
     for name in ("ensemble-K=2#0", "student-K=2#0"):
         for key in ("minADE", "minFDE", "NLL", "brier-minFDE", "mAP/avg", "MissRate/avg"):
             assert math.isfinite(res[name][key]), (name, key)
-    # all K*N = 12 modes: more than the WOMD report reads (6), so only the displacement metrics
+    # all K*N = 16 modes: more than the WOMD report reads (6), so only the displacement metrics
     assert math.isfinite(res["ensemble-all#0"]["minADE"]) and "mAP/avg" not in res["ensemble-all#0"]
     assert res["ensemble-K=2#0"]["rel-FLOPs"] == 2.0 and res["teacher#0"]["rel-FLOPs"] == 1.0
     # a subset of one teacher at tau 1 is that teacher
@@ -139,8 +113,8 @@ def children(client, done):
     return {r.info.run_name: r for r in runs}
 
 
-def test_mlflow_run_tree(first, mlflow_server):
-    _, done = first
+def test_mlflow_run_tree(tiny_study, mlflow_server):
+    done = tiny_study.done
     client = MlflowClient(tracking_uri=mlflow_server)
     exp = client.get_experiment(done["experiment_id"])
     assert exp.tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]  # the UI opens on its runs
@@ -158,13 +132,16 @@ def test_mlflow_run_tree(first, mlflow_server):
         "baseline",
         "student",
         "ensemble",
+        "physics",
     }
     # every child carries as params what tells it from its siblings
     for name, r in by_name.items():
         p = r.data.params
         assert {"model", "rel-FLOPs"} <= set(p), name
         if r.data.tags["stage"] == "ensemble":
-            assert {"K", "tau", "M_T", "method", "replicas"} <= set(p), name
+            assert {"K", "tau", "M_T", "reduction.method", "replicas"} <= set(p), name
+        elif r.data.tags["stage"] == "physics":
+            assert {"num_modes", "checkpoint"} <= set(p) and "train_steps" not in p, name
         else:
             assert {"seed", "num_modes", "epochs", "train_steps", "checkpoint"} <= set(p), name
             assert int(p["train_steps"]) > 0 and "model_uri" in r.data.tags, name
@@ -192,8 +169,8 @@ def test_mlflow_run_tree(first, mlflow_server):
     assert {"results.md", "results.csv", "scaling.png", "tau.png", "scenes.png"} <= artifacts
 
 
-def test_registered_student_predicts_as_its_checkpoint(first, mlflow_server, monkeypatch):
-    overrides, done = first
+def test_registered_student_predicts_as_its_checkpoint(tiny_study, mlflow_server, monkeypatch):
+    done = tiny_study.done
     (student,) = [s for s in done["students"] if s.name == "student-K=2#0"]
     client = MlflowClient(tracking_uri=mlflow_server)
     (version,) = [
@@ -203,7 +180,7 @@ def test_registered_student_predicts_as_its_checkpoint(first, mlflow_server, mon
     ]
     monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server)  # where load_model looks
     logged = mlflow.pytorch.load_model(f"models:/dag-test-student/{version.version}")
-    cfg = load(overrides)
+    cfg = load(tiny_study.overrides)
     (val,) = Path(data_dir(cfg), "val").glob("shard-*.parquet")
     batch = {k: v[:16] for k, v in collate(read_shard(str(val), list(INPUT_KEYS))).items()}
     with torch.no_grad():
@@ -212,8 +189,9 @@ def test_registered_student_predicts_as_its_checkpoint(first, mlflow_server, mon
         torch.testing.assert_close(getattr(got, name), getattr(want, name), atol=1e-5, rtol=0)
 
 
-def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(first, mlflow_server):
-    overrides, done = first
+@pytest.mark.last
+def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(tiny_study, mlflow_server):
+    done = tiny_study.done
     client = MlflowClient(tracking_uri=mlflow_server)
 
     def count(stage=None):
@@ -221,7 +199,7 @@ def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(first, mlflow_se
         return len(client.search_runs([done["experiment_id"]], where, max_results=1000))
 
     runs, teachers = count(), count("teacher")
-    again = run(load([*overrides, *STUDY]))
+    again = run(load(tiny_study.overrides))
     models = (*again["teachers"], *again["baselines"], *again["students"])
     assert all(t.reused for t in models)
     assert all(t["reused"] for t in again["targets"].values())
@@ -229,7 +207,7 @@ def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(first, mlflow_se
     assert again["run_id"] == done["run_id"] and count() == runs  # the same parent, no new run
     assert [t.run_id for t in again["teachers"]] == [t.run_id for t in done["teachers"]]
 
-    more = run(load([*overrides, "K=3"]))  # without the study: one student, one baseline
+    more = run(load([*tiny_study.base, "K=3"]))  # without the study: one student, one baseline
     assert [t.reused for t in more["teachers"]] == [True, True, False]
     assert [t.key for t in more["teachers"][:2]] == [t.key for t in done["teachers"]]
     assert more["baselines"][0].reused  # the baseline does not depend on K

@@ -6,12 +6,13 @@ import dataclasses
 
 import pytest
 import torch
-from helpers_models import SIZES, random_batch, stats
+from helpers_models import SIZES, stats
 
 from models.ensemble import Ensemble
 from models.mixture import TrajectoryMixture
 from models.presets import get_preset
 from models.wayformer import Wayformer
+from scenes.random_examples import random_batch
 
 SIZE = SIZES["full"]
 

@@ -7,7 +7,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
-from helpers_models import SIZES, random_batch, stats
+from helpers_models import SIZES, stats
 
 from models.presets import get_preset
 from models.wayformer import INPUT_KEYS, Wayformer
@@ -23,6 +23,7 @@ from orchestration.export import (
     runtimes,
     write,
 )
+from scenes.random_examples import random_batch
 
 pytestmark = pytest.mark.slow  # each capture takes seconds
 SIZE = SIZES["full"]

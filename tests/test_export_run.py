@@ -3,6 +3,7 @@ real MLflow store: the files, onnxruntime reproducing results.csv, the latency t
 MLflow, and bad input refused with one line and exit code 2."""
 
 import csv
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 import pytest
-import ray
 import torch
 from mlflow.tracking import MlflowClient
 
@@ -18,26 +18,19 @@ from metrics.displacement import min_ade
 from models.wayformer import INPUT_KEYS
 from orchestration.config import load
 from orchestration.latency import all_threads
-from orchestration.run import data_dir, run
+from orchestration.run import data_dir, pipeline_name
 from scenes.shards import iter_batches, read_json
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[1]
-# Teachers with more modes than eval.num_modes (6): scoring one aggregates its modes first.
-RUN = ["K=2", "preset=tiny", "model.num_modes=8"]
 QUICK = ["export.warmup=1", "export.repeats=3"]
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> list[str]:
-    """One tiny pipeline (MLflow in its output folder, the default); its overrides."""
-    overrides = [*RUN, f"output={tmp_path_factory.mktemp('export-run')}"]
-    ray.init(address="local", num_cpus=2, include_dashboard=False)
-    try:
-        run(load(overrides))
-    finally:
-        ray.shutdown()
-    return overrides
+def trained(tiny_study) -> list[str]:
+    """The session's tiny study (its teachers have 8 modes, more than eval.num_modes: scoring
+    one aggregates its modes first); the overrides of its run."""
+    return tiny_study.overrides
 
 
 def export(*args: str) -> subprocess.CompletedProcess:
@@ -74,7 +67,14 @@ def test_export_writes_checked_models_and_the_latency_table(trained):
     rows = results(cfg)
     for model in models:
         minade = float(rows[model]["minADE"])
-        assert f"{model}: minADE: results.csv {minade:.6f}, onnxruntime {minade:.6f}" in done.stdout
+        line = re.search(
+            rf"^{re.escape(model)}: minADE: results.csv (\S+), onnxruntime (\S+),",
+            done.stdout,
+            re.M,
+        )
+        assert line and float(line[1]) == pytest.approx(minade, abs=1e-6), done.stdout
+        # the teacher's 8 modes are aggregated to 6 first: k-means may move by the outputs' gap
+        assert float(line[2]) == pytest.approx(minade, abs=1e-4), line[0]
 
     # onnxruntime on the val shards, fed by input name, gives the student's val minADE (its 6
     # modes are the 6 scored: nothing to reduce).
@@ -109,9 +109,10 @@ def test_export_writes_checked_models_and_the_latency_table(trained):
     assert f"| student-K=2#0 | {flops:.3f} | onnxruntime | 1 |" in table
 
     # MLflow: the table in the pipeline run, the latency and the files in the student's run.
-    client = MlflowClient(f"sqlite:///{cfg.output}/mlflow.db")
+    client = MlflowClient(cfg.mlflow.tracking_uri)
     exp = client.get_experiment_by_name(cfg.mlflow.experiment)
-    (parent,) = client.search_runs([exp.experiment_id], "tags.stage = 'pipeline'")
+    query = f"attributes.run_name = '{pipeline_name(cfg)}'"
+    (parent,) = client.search_runs([exp.experiment_id], query)
     assert {a.path for a in client.list_artifacts(parent.info.run_id, "export")} == {
         "export/latency.md",
         "export/latency.csv",

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers_models import SIZES, random_batch, stats
+from helpers_models import SIZES, stats
 from torch import nn
 
 from models.ensemble import Ensemble
 from models.flops import forward_flops, relative_flops
 from models.presets import PRESETS, get_preset
 from models.wayformer import Wayformer
+from scenes.random_examples import random_batch
 
 SIZE = SIZES["full"]
 

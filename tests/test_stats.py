@@ -8,8 +8,9 @@ from dataclasses import asdict
 
 import pytest
 import torch
-from helpers_models import SIZES, random_batch
+from helpers_models import SIZES
 
+from scenes.random_examples import random_batch
 from scenes.stats import DataStats, compute, constant_velocity, fan_grid, fan_means, rank_greedily
 
 

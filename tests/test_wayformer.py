@@ -7,10 +7,11 @@ import math
 
 import pytest
 import torch
-from helpers_models import SIZES, random_batch, stats
+from helpers_models import SIZES, stats
 
 from models.presets import PRESETS, WayformerConfig, get_preset
 from models.wayformer import INPUT_KEYS, Wayformer
+from scenes.random_examples import random_batch
 
 LARGE = {"paper_teacher", "paper_student"}  # forward on one example only, to stay quick
 
