@@ -153,7 +153,8 @@ def test_mlflow_run_tree(tiny_study, mlflow_server):
     assert by_name["student-MT=6-NS=6-1:1#0"].data.params["form"] == "one_to_one"
     assert math.isfinite(by_name["ensemble-K=1"].data.metrics["val/sd/minADE"])
     teacher = by_name["teacher#0"]
-    assert teacher.data.params["seed"] == "0" and teacher.data.params["model"] == "tiny"
+    assert teacher.data.params["seed"] == "0"
+    assert teacher.data.params["model"] == "tiny(num_modes=8)"  # the preset and what differs
     assert math.isfinite(teacher.data.metrics["val_loss"])  # logged by the Ray worker
     inputs = {d.dataset.name: d for d in teacher.inputs.dataset_inputs}
     train = next(d for d in inputs.values() if d.tags[0].value == "training")
