@@ -36,13 +36,25 @@ class Samples:
         self.root = root
 
     def __truediv__(self, name: str) -> Path:
-        path = self.root / name
-        if not path.exists():
-            reason = f"sample {path} is missing (set {SAMPLES_ENV}; README: Data samples)"
-            if os.environ.get("CI") == "true":
-                pytest.fail(reason)
-            pytest.skip(reason)
-        return path
+        return present(self.root / name, f"set {SAMPLES_ENV}; README: Data samples")
+
+
+def present(path: Path, hint: str) -> Path:
+    """`path`, or the test is skipped with one line saying it is absent (under CI=true it
+    fails: CI must have every file of ../shared)."""
+    if not path.exists():
+        reason = f"{path} is missing ({hint})"
+        if os.environ.get("CI") == "true":
+            pytest.fail(reason)
+        pytest.skip(reason)
+    return path
+
+
+@pytest.fixture(scope="session")
+def kuberay_crd() -> Path:
+    """KubeRay's RayJob CRD (../shared/kuberay beside the repository; see its SOURCES.md)."""
+    crd = Path(__file__).resolve().parents[2] / "shared" / "kuberay" / "ray.io_rayjobs.yaml"
+    return present(crd, "KubeRay's CRD comes with ../shared")
 
 
 @pytest.fixture(scope="session")

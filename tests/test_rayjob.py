@@ -18,7 +18,6 @@ from orchestration.config import load
 
 REPO = Path(__file__).resolve().parents[1]
 MANIFEST = REPO / "deploy" / "rayjob.yaml"
-CRD = REPO.parent / "shared" / "kuberay" / "ray.io_rayjobs.yaml"
 
 
 def strict(schema: dict) -> dict:
@@ -33,10 +32,8 @@ def strict(schema: dict) -> dict:
 
 
 @pytest.fixture(scope="module")
-def validator() -> jsonschema.Draft7Validator:
-    if not CRD.is_file():
-        pytest.fail(f"{CRD} is missing: the CRD comes with ../shared")
-    crd = yaml.safe_load(CRD.read_text())
+def validator(kuberay_crd: Path) -> jsonschema.Draft7Validator:
+    crd = yaml.safe_load(kuberay_crd.read_text())
     (version,) = [v for v in crd["spec"]["versions"] if v["storage"]]
     assert version["name"] == "v1"
     return jsonschema.Draft7Validator(strict(version["schema"]["openAPIV3Schema"]))
