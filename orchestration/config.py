@@ -115,7 +115,7 @@ class TrainConfig:
     # for 1M steps at batch 256
     warmup_steps: int = 100  # linear warm-up, then linear decay to 0
     weight_decay: float = 0.01
-    grad_clip: float = 1.0
+    grad_clip: float = 0.25  # 1.0 let one seed in four plateau at 0.82x the fan (README)
     val_examples: int = 512  # val examples scored after each epoch (rank 0)
     num_workers: int = 1  # Ray Train workers per model (data parallel)
     cpus_per_worker: float = 1.0
