@@ -1,9 +1,12 @@
 """DAG benchmarks on this machine (2 CPUs), each ratio measured in one run:
 
 1. K=2 teachers trained in parallel vs one after the other (wall-time ratio);
-2. the ensemble stage with 2 actors vs 1 (wall-time ratio);
-3. the share of wall time that is Ray start-up and per-run overhead in a pipeline: Ray start,
-   and each training run's time outside its own epochs (worker-group start, teardown).
+2. K=4 teachers in one queue per slot (today's `fit_all`: a worker group trains model after
+   model) vs one trainer per model, two at a time (the reference: how `fit_all` ran before);
+3. the ensemble stage with 2 actors vs 1 (wall-time ratio);
+4. the share of wall time that is Ray start-up and per-run overhead: Ray start, and the time
+   outside the models' epochs (worker-group start, teardown) for sequential single-model
+   trainers and for the queues.
 
     python benchmarks/bench_dag.py [--scenes 300] [--epochs 2]
 """
@@ -14,6 +17,7 @@ import argparse
 import os
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
@@ -31,10 +35,10 @@ from orchestration.tracking import Tracker
 from orchestration.trainers import Launch, fit_all
 
 
-def _teachers(cfg, manifest, tracker, seeds, parallel):
-    """Trains fresh teachers (a unique key suffix: nothing reused) and times the wall clock."""
-    tag = f"-{'par' if parallel else 'seq'}-{time.time_ns()}"
-    launches = [
+def _launches(cfg, manifest, seeds, tag):
+    """Fresh teachers (a unique key suffix: nothing reused)."""
+    tag = f"-{tag}-{time.time_ns()}"
+    return [
         Launch(
             f"teacher-{s}",
             train_key(cfg, "teacher", manifest["fingerprint"], cfg.model, s) + tag,
@@ -44,12 +48,17 @@ def _teachers(cfg, manifest, tracker, seeds, parallel):
         )
         for s in seeds
     ]
+
+
+def _timed(fit, launches):
     t0 = time.perf_counter()
-    if parallel:
-        done = fit_all(launches, cfg.train, cfg.output, tracker)
-    else:
-        done = [fit_all([launch], cfg.train, cfg.output, tracker)[0] for launch in launches]
+    done = fit(launches)
     return time.perf_counter() - t0, done
+
+
+def _outside(wall: float, done, slots: int) -> float:
+    """Share of the slots' wall time outside the models' epochs."""
+    return 1 - sum(t.metrics["train_seconds"] for t in done) / (wall * slots)
 
 
 def main() -> None:
@@ -72,8 +81,20 @@ def main() -> None:
     ray_start = time.perf_counter() - t0
     tracker = Tracker(cfg.mlflow.tracking_uri, "bench", "bench", {}, {})
 
-    seq_s, seq = _teachers(cfg, manifest, tracker, [0, 1], parallel=False)
-    par_s, par = _teachers(cfg, manifest, tracker, [0, 1], parallel=True)
+    def queued(launches):
+        return fit_all(launches, cfg.train, cfg.output, tracker)
+
+    def one_by_one(launches):
+        return [fit_all([launch], cfg.train, cfg.output, tracker)[0] for launch in launches]
+
+    def per_model(launches):  # the reference: a trainer per model, two at a time
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            return list(pool.map(lambda launch: one_by_one([launch])[0], launches))
+
+    seq_s, seq = _timed(one_by_one, _launches(cfg, manifest, [0, 1], "seq"))
+    par_s, par = _timed(queued, _launches(cfg, manifest, [0, 1], "par"))
+    ref4_s, _ = _timed(per_model, _launches(cfg, manifest, [0, 1, 2, 3], "ref4"))
+    q4_s, q4 = _timed(queued, _launches(cfg, manifest, [0, 1, 2, 3], "queue4"))
 
     ensemble_s = {}
     for actors in (1, 2):
@@ -83,7 +104,6 @@ def main() -> None:
         build_targets(c.output, manifest, par, c.ensemble)
         ensemble_s[actors] = time.perf_counter() - t0
 
-    inside = sum(r.metrics["train_seconds"] for r in seq)
     print(
         f"train examples: {manifest['splits']['train']['examples']}, epochs: {args.epochs}, "
         f"model: cpu_teacher (d_model {cfg.model.d_model}), 2 CPUs"
@@ -92,6 +112,8 @@ def main() -> None:
     print("|---|---|---|")
     print(f"| 2 teachers one after the other | {seq_s:.1f} | |")
     print(f"| 2 teachers in parallel | {par_s:.1f} | {seq_s / par_s:.2f}x faster |")
+    print(f"| 4 teachers, a trainer per model, 2 at a time (before) | {ref4_s:.1f} | |")
+    print(f"| 4 teachers, one queue per slot | {q4_s:.1f} | {ref4_s / q4_s:.2f}x faster |")
     print(f"| ensemble stage, 1 actor | {ensemble_s[1]:.1f} | |")
     print(
         f"| ensemble stage, 2 actors | {ensemble_s[2]:.1f} | "
@@ -99,8 +121,12 @@ def main() -> None:
     )
     print(f"| Ray start-up | {ray_start:.1f} | |")
     print(
-        f"| sequential teachers: time outside their epochs | {seq_s - inside:.1f} | "
-        f"{(seq_s - inside) / seq_s:.0%} of their wall time |"
+        f"| sequential teachers: time outside their epochs | | "
+        f"{_outside(seq_s, seq, 1):.0%} of their wall time |"
+    )
+    print(
+        f"| 4 teachers in 2 queues: time outside their epochs | | "
+        f"{_outside(q4_s, q4, 2):.0%} of the slots' wall time |"
     )
     ray.shutdown()
 

@@ -123,7 +123,8 @@ class TrainConfig:
     torch_threads: int = 1  # intra-op threads per worker
     max_failures: int = 2  # worker deaths a run survives, restoring its last checkpoint
     max_parallel: int = 0  # models training at once; 0: as many as the cluster fits
-    inject_failure_epoch: int = -1  # tests of fault tolerance: teacher 0's worker dies once here
+    inject_failure_epoch: int = -1  # tests of fault tolerance: the last teacher's worker dies
+    # once here (with one slot, after the others trained in the same worker group)
 
 
 @dataclass(frozen=True)

@@ -55,6 +55,7 @@ class Progress:
     name: str = ""
     every: float = 2.0
     _per_epoch: int = field(default=1, repr=False)
+    _epochs: int = field(default=1, repr=False)
     _last: float = field(default=0.0, repr=False)
     _on: bool = field(default=False, repr=False)
 
@@ -62,10 +63,21 @@ class Progress:
         """Called once per attempt, before the first step (`first_epoch` > 0 after a restore);
         only `rank` 0 reports."""
         self._on = self.board is not None and rank == 0
-        self._per_epoch = max(1, total_steps // max(epochs, 1))
+        self._per_epoch, self._epochs = max(1, total_steps // max(epochs, 1)), epochs
         first = first_epoch * self._per_epoch
         t = time.time()
-        self._send(total=total_steps, epochs=epochs, epoch=first_epoch, step=first, s0=first, t0=t)
+        # a queued model starts when the one before it in its worker group ends
+        begun = {"started": t} if first_epoch == 0 else {}
+        self._send(
+            state="running",
+            total=total_steps,
+            epochs=epochs,
+            epoch=first_epoch,
+            step=first,
+            s0=first,
+            t0=t,
+            **begun,
+        )
 
     def step(self, epoch: int, steps: int, loss: float) -> None:
         """After `steps` optimizer steps of `epoch` (0-based); `loss`: the epoch's running mean."""
@@ -78,7 +90,9 @@ class Progress:
         """After `epoch`'s validation: its `train_loss` and `val_minADE`."""
         val = metrics.get("val_minADE", math.nan)
         step = (epoch + 1) * self._per_epoch
-        self._send(epoch=epoch + 1, step=step, loss=metrics["train_loss"], val_minADE=val)
+        # the last epoch: trained (the driver marks it done once its checkpoint is recorded)
+        ended = {"state": "trained", "ended": time.time()} if epoch + 1 >= self._epochs else {}
+        self._send(epoch=epoch + 1, step=step, loss=metrics["train_loss"], val_minADE=val, **ended)
 
     def _send(self, **fields: Any) -> None:
         if self._on:  # fire and forget: training never waits for the display
@@ -232,8 +246,14 @@ class Display:
         with self._lock:
             for name, report in reports.items():
                 row = self._rows.get(name)
-                if row is not None and row.get("state") == "running":
-                    row.update(report)
+                if row is None or row.get("state") not in ("queued", "running", "trained"):
+                    continue
+                was = row.get("state")
+                row.update(report)
+                if was == "queued":  # its turn in its queue
+                    self._event(name, f"{name:<24}  started")
+                if was != "trained" and row["state"] == "trained":
+                    self._event(name)
 
     def _lines(self) -> list[str]:
         if not self._stage:

@@ -1,16 +1,14 @@
-"""Stage 4, students: TorchTrainers on distillation shards, read as Ray Datasets
-(`get_dataset_shard`), with L = L_DistillNLL + w_gt * L_gt in each plan's form.
+"""Stage 4, students: Ray Train on the distillation shards (read straight from storage, as the
+teachers read theirs), with L = L_DistillNLL + w_gt * L_gt in each plan's form.
 
 The targets of every plan (its teachers and ensemble settings) are built first (stage 3), one
-Ray Data pass per distinct key, then all students train in one parallel pool."""
+Ray Data pass per distinct key, then all students train, one queue per slot."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, replace
 from typing import Any
-
-import ray.data
 
 from losses.distill import DistillConfig as LossConfig
 from orchestration.config import Config
@@ -19,6 +17,7 @@ from orchestration.study import StudentPlan
 from orchestration.teachers import gt_job, train_key
 from orchestration.tracking import DataInput, Tracker
 from orchestration.trainers import Launch, Trained, fit_all
+from scenes.shards import list_shards
 
 
 def _launch(
@@ -35,10 +34,14 @@ def _launch(
         distill={k: v for k, v in asdict(d).items() if k != "from_sizes"},
     )
     loss = LossConfig(form=d.form, w_var=d.w_var, num_samples=d.num_samples, w_gt=d.w_gt)
-    job = replace(
-        gt_job(cfg, manifest, plan.model, plan.seed), kind="distill", train_paths=[], loss=loss
-    )
     folder = targets["folder"]
+    job = replace(
+        gt_job(cfg, manifest, plan.model, plan.seed),
+        kind="distill",
+        train_paths=list_shards(folder),
+        train_rows=targets["rows"],
+        loss=loss,
+    )
     tags = {
         "K": plan.size,
         "form": d.form,
@@ -55,11 +58,6 @@ def _launch(
         job,
         "student",
         tags,
-        # Read before the trainer starts: a dataset read inside a trainer starts with a
-        # file-listing task that needs a whole CPU, and parallel students holding every CPU
-        # would all wait on it forever (seen with 2 students on 2 CPUs; the listing task's
-        # resources cannot be set). Materialised blocks only need the split coordinator.
-        datasets=lambda: {"train": ray.data.read_parquet(folder).materialize()},
         params={"w_gt": d.w_gt, "w_var": d.w_var},
         inputs=[distilled],
         # the main students become versions of one registered model; the ablations do not

@@ -111,7 +111,7 @@ def train_teachers(
     for i, seed in enumerate(cfg.teacher_seeds()):
         key = train_key(cfg, "teacher", data_key, cfg.model, seed)
         job = gt_job(cfg, manifest, cfg.model, seed)
-        if i == 0 and cfg.train.inject_failure_epoch >= 0:
+        if i == cfg.K - 1 and cfg.train.inject_failure_epoch >= 0:
             job.fail_marker, job.fail_epoch = (
                 failure_marker(cfg.output, key),
                 cfg.train.inject_failure_epoch,

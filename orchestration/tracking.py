@@ -158,6 +158,10 @@ class RunRef:
         batch = [Metric(k, float(v), now, step or 0) for k, v in metrics.items()]
         self.client().log_batch(self.run_id, metrics=batch)
 
+    def started(self) -> None:
+        """Marks the run RUNNING (a queued model's run waits as SCHEDULED until its turn)."""
+        self.client().update_run(self.run_id, status="RUNNING")
+
     def log_params(self, params: Mapping[str, Any]) -> None:
         """Logs params (MLflow refuses a changed value, accepts the same one again)."""
         items = sorted((k, str(v)[:6000]) for k, v in params.items())
@@ -246,9 +250,10 @@ class Tracker:
         """A handle on an existing run of this store."""
         return RunRef(self.uri, run_id)
 
-    def resume(self, ref: RunRef) -> None:
-        """Marks a run found again (a killed training run that Ray resumes) as running."""
-        self.client.update_run(ref.run_id, status="RUNNING")
+    def set_status(self, ref: RunRef, status: str) -> None:
+        """RUNNING (e.g. a killed training run found again, which Ray resumes) or SCHEDULED (a
+        model waiting in a queue)."""
+        self.client.update_run(ref.run_id, status=status)
 
     def set_tags(self, ref: RunRef, tags: Mapping[str, Any]) -> None:
         batch = [RunTag(k, str(v)[:8000]) for k, v in tags.items()]

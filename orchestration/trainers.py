@@ -1,23 +1,29 @@
 """Launching many Ray Train runs at once, each resumable and tracked in MLflow.
 
+The models to train are split into one queue per slot (as many as the cluster fits at once),
+balanced by their cost, and each queue is one `TorchTrainer` whose worker group trains its models
+one after another (`training.train_loop`). A trainer's fixed cost (actors, placement group, the
+train context, imports: ~25 s of a tiny model's 30 s on 2 CPUs) is then paid once per slot, not
+once per model. Ray Train still owns checkpointing, failure restore and reporting: every report
+names its model, and the driver reads each model's final checkpoint off the run's result.
+
 Why threads and not a Tuner: Ray Train V2 documents both a Tune `Tuner` over a driver function
 that builds a `TorchTrainer` and plain `.fit()` calls from threads. On this 2-CPU machine two
 tiny trainers took 26.7 s from threads and 46.9 s through a Tuner (and one after the other 40.1 s):
 the Tuner adds a trial actor and its own scheduling for nothing we use (no search, no early
 stopping). Threads keep each run an ordinary `TorchTrainer` whose placement group waits for
-resources, so a cluster's autoscaler sees the pending teachers and scales up.
+resources, so a cluster's autoscaler sees the pending queues and scales up.
 
-Every run is keyed by the hash of what produced it. Its Ray run name carries that key, so a
-killed pipeline that reruns the same run resumes it from its last checkpoint (Ray's behaviour
-for a reused name), while a changed config can never resume someone else's run. A finished run
-leaves `<output>/models/<key>.json`; a rerun reuses it without training.
+Every model is keyed by the hash of what produced it, and a queue's Ray run name by its models'
+keys, so a killed pipeline that reruns the same queue resumes it from its last checkpoint (Ray's
+behaviour for a reused name), while a changed config can never resume someone else's run. A
+finished model leaves `<output>/models/<key>.json`; a rerun reuses it without training.
 """
 
 from __future__ import annotations
 
 import os
 import posixpath
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -28,6 +34,7 @@ import ray.train
 from ray.train.torch import TorchTrainer
 
 from models.presets import PRESETS, WayformerConfig
+from models.wayformer import Wayformer
 from orchestration import checkpoints, mlmodels, progress
 from orchestration.config import TrainConfig, fingerprint
 from orchestration.tracking import DataInput, RunRef, Tracker
@@ -49,7 +56,7 @@ class Trained:
 
 @dataclass
 class Launch:
-    """One run to launch: `job` on `datasets` (Ray Datasets, or a factory building them).
+    """One model to train: `job`, tracked as an MLflow run of `stage`.
 
     `params` are MLflow params beside those read off the job (model preset, seed, modes, epochs,
     ...); `inputs` are datasets beside the job's shard files; `register` is the registered model
@@ -61,7 +68,6 @@ class Launch:
     job: TrainJob
     stage: str
     tags: dict[str, Any]
-    datasets: Callable[[], dict[str, Any]] | None = None
     params: dict[str, Any] = field(default_factory=dict)
     inputs: list[DataInput] = field(default_factory=list)
     register: str = ""
@@ -134,9 +140,23 @@ def _log_model(tracker: Tracker, ref: RunRef, launch: Launch, checkpoint: str) -
     tracker.set_tags(ref, {"model_uri": uri})
 
 
-def _fit(launch: Launch, train: TrainConfig, output: str, tracker: Tracker) -> Trained:
+@dataclass
+class _Pending:
+    """A model to train, its MLflow run opened."""
+
+    launch: Launch
+    ref: RunRef
+    cost: float  # parameters x examples seen: what balances the queues
+
+
+def _record_path(output: str, key: str) -> str:
+    return f"{output}/models/{key}.json"
+
+
+def _open(launch: Launch, output: str, tracker: Tracker) -> Trained | _Pending:
+    """The launch's MLflow run (found or made), and its model if a record says it is trained."""
     display = progress.current()
-    record_path = f"{output}/models/{launch.key}.json"
+    record_path = _record_path(output, launch.key)
     record = read_json(record_path)
     # one MLflow run per model record: the same training in another output is another model
     tags = {**launch.tags, "train_key": launch.key}
@@ -153,58 +173,105 @@ def _fit(launch: Launch, train: TrainConfig, output: str, tracker: Tracker) -> T
             tracker.finish(ref)
         _log_model(tracker, ref, launch, record["checkpoint"])
         return Trained(**{**record, "run_id": ref.run_id, "reused": True})
+    job = launch.job
+    size = sum(p.numel() for p in Wayformer(job.model, job.sizes, job.stats).parameters())
+    return _Pending(launch, ref, float(size) * job.train_rows * job.epochs)
 
-    if not created:  # an earlier attempt was killed: Ray resumes it, and so does its run
-        tracker.resume(ref)
-    job = replace(launch.job, run=ref, progress=display.reporter(launch.name))
+
+def queues(costs: list[float], slots: int) -> list[list[int]]:
+    """Indices of `costs` split into at most `slots` queues of near-equal total cost (the
+    costliest first, each to the lightest queue), each queue in index order."""
+    loads: list[tuple[float, list[int]]] = [(0.0, []) for _ in range(min(slots, len(costs)))]
+    for i in sorted(range(len(costs)), key=lambda i: -costs[i]):
+        q = min(range(len(loads)), key=lambda q: loads[q][0])
+        loads[q] = (loads[q][0] + costs[i], [*loads[q][1], i])
+    return [sorted(members) for _, members in loads]
+
+
+_BOOKKEEPING = ("model", "final")  # report keys that place a report in its queue
+
+
+def _fit_queue(
+    queue: list[_Pending], train: TrainConfig, output: str, tracker: Tracker
+) -> list[Trained]:
+    """Trains `queue` in one worker group, one model after another."""
+    display = progress.current()
+    jobs = []
+    for position, p in enumerate(queue):
+        status = "RUNNING" if position == 0 else "SCHEDULED"  # a resumed run is running again
+        tracker.set_status(p.ref, status)
+        jobs.append(replace(p.launch.job, run=p.ref, progress=display.reporter(p.launch.name)))
+    keys = [p.launch.key for p in queue]
+    name = queue[0].launch.name + (f"+{len(queue) - 1}" if len(queue) > 1 else "")
     trainer = TorchTrainer(
         train_loop,
-        train_loop_config={"job": job},
+        train_loop_config={"jobs": jobs},
         scaling_config=ray.train.ScalingConfig(
             num_workers=train.num_workers,
             use_gpu=train.use_gpu,
             resources_per_worker={"CPU": train.cpus_per_worker},
         ),
         run_config=ray.train.RunConfig(
-            name=f"{launch.name}-{launch.key}",
+            name=f"{name}-{fingerprint({'queue': keys})}",
             storage_path=storage_path(output),
             failure_config=ray.train.FailureConfig(max_failures=train.max_failures),
-            checkpoint_config=ray.train.CheckpointConfig(num_to_keep=2),
+            # every model's final checkpoint is kept (score 1), plus the latest for a restore
+            checkpoint_config=ray.train.CheckpointConfig(
+                num_to_keep=len(queue),
+                checkpoint_score_attribute="final",
+                checkpoint_score_order="max",
+            ),
         ),
-        datasets=launch.datasets() if launch.datasets else None,
     )
-    display.running(launch.name)
+    display.running(queue[0].launch.name)
     try:
         result = trainer.fit()
     except Exception:
-        display.done(launch.name, {}, failed=True)
-        tracker.finish(ref, "FAILED")
+        for p in queue:
+            display.done(p.launch.name, {}, failed=True)
+            tracker.finish(p.ref, "FAILED")
         raise
-    metrics = {k: float(v) for k, v in result.metrics.items() if isinstance(v, int | float)}
-    tracker.log_new(ref, {}, {"checkpoint": result.checkpoint.path})  # a resumed run may have it
-    trained = Trained(launch.name, launch.key, result.checkpoint.path, metrics, ref.run_id)
-    write_json({k: v for k, v in asdict(trained).items() if k != "reused"}, record_path)
-    _log_model(tracker, ref, launch, trained.checkpoint)
-    tracker.finish(ref)
-    display.done(launch.name, metrics)
-    return trained
+    finals = {m["model"]: (c, m) for c, m in result.best_checkpoints or [] if m.get("final")}
+    out = []
+    for index, p in enumerate(queue):
+        checkpoint, reported = finals[index]
+        metrics = {
+            k: float(v)
+            for k, v in reported.items()
+            if isinstance(v, int | float) and k not in _BOOKKEEPING
+        }
+        tracker.log_new(p.ref, {}, {"checkpoint": checkpoint.path})  # a resumed run may have it
+        trained = Trained(p.launch.name, p.launch.key, checkpoint.path, metrics, p.ref.run_id)
+        record = {k: v for k, v in asdict(trained).items() if k != "reused"}
+        write_json(record, _record_path(output, p.launch.key))
+        _log_model(tracker, p.ref, p.launch, trained.checkpoint)
+        tracker.finish(p.ref)
+        display.done(p.launch.name, metrics)
+        out.append(trained)
+    return out
 
 
 def fit_all(
     launches: list[Launch], train: TrainConfig, output: str, tracker: Tracker
 ) -> list[Trained]:
-    """Trains every launch (reusing finished ones), as many at once as the cluster fits.
+    """Trains every launch (reusing finished ones) in one queue per slot, the queues at once.
 
     Returns:
         One `Trained` per launch, in order. The first failure propagates.
     """
-    if not launches:
-        return []
     for launch in launches:
         progress.current().queued(launch.name)
-    with ThreadPoolExecutor(max_workers=min(len(launches), parallel_slots(train))) as pool:
-        futures = [pool.submit(_fit, launch, train, output, tracker) for launch in launches]
-        return [f.result() for f in futures]
+    opened = [_open(launch, output, tracker) for launch in launches]
+    pending = [o for o in opened if isinstance(o, _Pending)]
+    plan = queues([p.cost for p in pending], parallel_slots(train)) if pending else []
+    trained: dict[str, Trained] = {}
+    with ThreadPoolExecutor(max_workers=max(1, len(plan))) as pool:
+        futures = [
+            pool.submit(_fit_queue, [pending[i] for i in q], train, output, tracker) for q in plan
+        ]
+        for future in futures:
+            trained.update((t.key, t) for t in future.result())
+    return [o if isinstance(o, Trained) else trained[o.launch.key] for o in opened]
 
 
 def failure_marker(output: str, key: str) -> str:

@@ -1,11 +1,13 @@
 """The training loop every model shares, as plain torch inside a Ray Train worker.
 
-One loop, two losses: `gt` (the Wayformer ground-truth loss: teachers and the baseline, reading
-example shards straight from storage) and `distill` (the student: L_DistillNLL + w_gt L_gt,
-reading distillation shards through Ray Data's `get_dataset_shard`). AdamW with a linear warm-up
-and then a linear decay to 0 (the paper decays linearly; the warm-up keeps the first steps of a
-short CPU run from wrecking the initialisation). Each epoch ends with a checkpoint and a report; a
-restarted worker resumes from the last checkpoint.
+One worker group trains a queue of models one after another (`train_loop`), so Ray's start-up
+and teardown (actors, placement group, imports, the train context) are paid once per queue, not
+once per model. One loop, two losses: `gt` (the Wayformer ground-truth loss: teachers and the
+baseline) and `distill` (the student: L_DistillNLL + w_gt L_gt); both read their shards straight
+from storage, reshuffled each epoch. AdamW with a linear warm-up and then a linear decay to 0 (the
+paper decays linearly; the warm-up keeps the first steps of a short CPU run from wrecking the
+initialisation). Each epoch ends with a checkpoint and a report naming the model of the queue it
+belongs to; a restarted worker group resumes the queue at its last checkpoint.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from orchestration import checkpoints
 from orchestration.progress import Progress
 from orchestration.tracking import RunRef
 from scenes.schema import SceneSizes
-from scenes.shards import collate, iter_batches
+from scenes.shards import iter_batches
 from scenes.stats import DataStats
 
 TARGET_KEYS = ("fut_xy", "fut_valid")
@@ -55,7 +57,7 @@ class TrainJob:
         seed: Initialisation and shuffling seed.
         epochs, batch_size, lr, warmup_steps, weight_decay, grad_clip, torch_threads: from
             `TrainConfig`.
-        train_paths: Example shards (gt); distill reads the "train" Ray Dataset instead.
+        train_paths: Example shards (gt) or distillation shards (distill).
         train_rows: Rows in the training set (for the schedule's length).
         val_paths: Example shards scored after each epoch.
         val_examples: How many val examples to score.
@@ -93,21 +95,16 @@ class TrainJob:
 
 def _train_batches(job: TrainJob, epoch: int) -> Iterator[dict[str, torch.Tensor]]:
     ctx = ray.train.get_context()
-    rank, world = ctx.get_world_rank(), ctx.get_world_size()
-    if job.kind == "gt":
-        yield from iter_batches(
-            job.train_paths,
-            job.batch_size,
-            [*INPUT_KEYS, *TARGET_KEYS],
-            seed=job.seed * 1000 + epoch,
-            rank=rank,
-            world_size=world,
-            drop_last=True,
-        )
-        return
-    shard = ray.train.get_dataset_shard("train")
-    for batch in shard.iter_batches(batch_size=job.batch_size, batch_format="numpy"):
-        yield collate(batch)
+    keys = [*INPUT_KEYS, *TARGET_KEYS, *(TEACHER_KEYS if job.kind == "distill" else ())]
+    yield from iter_batches(
+        job.train_paths,
+        job.batch_size,
+        keys,
+        seed=job.seed * 1000 + epoch,
+        rank=ctx.get_world_rank(),
+        world_size=ctx.get_world_size(),
+        drop_last=True,
+    )
 
 
 def _loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], job: TrainJob) -> torch.Tensor:
@@ -178,10 +175,44 @@ def step(
     return loss.item()
 
 
+@dataclass
+class _Resume:
+    """Where a restored checkpoint leaves a model of the queue."""
+
+    epoch: int  # the first epoch still to train
+    weights: dict[str, torch.Tensor]
+    state: dict[str, Any]
+
+
+def _restored(jobs: list[TrainJob]) -> tuple[int, _Resume | None]:
+    """The queue position to start at, and how far that model had got (None: from scratch)."""
+    restored = ray.train.get_checkpoint()
+    if restored is None:
+        return 0, None
+    with restored.as_directory() as folder:
+        state = checkpoints.train_state(folder)
+        weights = torch.load(Path(folder) / "model.pt", weights_only=True, map_location="cpu")
+    index, epoch = state.get("model", 0), state["epoch"] + 1
+    if epoch >= jobs[index].epochs:  # that model had finished: the next one starts afresh
+        return index + 1, None
+    return index, _Resume(epoch, weights, state)
+
+
 def train_loop(config: dict[str, Any]) -> None:
-    """The Ray Train worker function: `config = {"job": TrainJob}`."""
-    job: TrainJob = config["job"]
-    torch.set_num_threads(job.torch_threads)
+    """The Ray Train worker function: `config = {"jobs": [TrainJob, ...]}`, trained in order.
+
+    Every report carries `model` (the job's position in the queue) and `final` (1 on its last
+    epoch), which the driver reads to find each model's final checkpoint.
+    """
+    jobs: list[TrainJob] = config["jobs"]
+    torch.set_num_threads(jobs[0].torch_threads)
+    first, resume = _restored(jobs)
+    for index in range(first, len(jobs)):
+        _train(jobs[index], index, resume if index == first else None)
+
+
+def _train(job: TrainJob, index: int, resume: _Resume | None) -> None:
+    """Trains one model of the queue from scratch or from `resume`."""
     torch.manual_seed(job.seed)
     device = ray.train.torch.get_device()
     model = ray.train.torch.prepare_model(Wayformer(job.model, job.sizes, job.stats))
@@ -189,21 +220,16 @@ def train_loop(config: dict[str, Any]) -> None:
     total_steps = max(1, job.epochs * math.ceil(job.train_rows / (job.batch_size * world)))
     opt, schedule = optimizer(model, job.lr, job.weight_decay, job.warmup_steps, total_steps)
     start, seconds = 0, 0.0
-    restored = ray.train.get_checkpoint()
-    if restored is not None:
-        with restored.as_directory() as folder:
-            state = checkpoints.train_state(folder)
-            getattr(model, "module", model).load_state_dict(
-                torch.load(Path(folder) / "model.pt", weights_only=True, map_location=device)
-            )
-        opt.load_state_dict(state["optimizer"])
-        schedule.load_state_dict(state["schedule"])
-        start = state["epoch"] + 1
-        seconds = state.get("train_seconds", 0.0)
+    if resume is not None:
+        getattr(model, "module", model).load_state_dict(resume.weights)
+        opt.load_state_dict(resume.state["optimizer"])
+        schedule.load_state_dict(resume.state["schedule"])
+        start, seconds = resume.epoch, resume.state.get("train_seconds", 0.0)
 
     rank = ray.train.get_context().get_world_rank()
     job.progress.start(total_steps, job.epochs, start, rank)
     if rank == 0 and job.run is not None:
+        job.run.started()
         job.run.log_params({"train_steps": total_steps})
     for epoch in range(start, job.epochs):
         if job.fail_marker and epoch == job.fail_epoch and not os.path.exists(job.fail_marker):
@@ -236,10 +262,12 @@ def train_loop(config: dict[str, Any]) -> None:
                     "optimizer": opt.state_dict(),
                     "schedule": schedule.state_dict(),
                     "epoch": epoch,
+                    "model": index,
                     "train_seconds": seconds,
                 }
                 checkpoints.save(folder, model, state)
                 checkpoint = ray.train.Checkpoint.from_directory(folder)
                 if job.run is not None:
                     job.run.log_metrics({k: v for k, v in metrics.items() if k != "epoch"}, epoch)
-            ray.train.report(metrics, checkpoint=checkpoint)
+            final = int(epoch == job.epochs - 1)
+            ray.train.report({**metrics, "model": index, "final": final}, checkpoint=checkpoint)

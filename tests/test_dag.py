@@ -222,11 +222,14 @@ def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(tiny_study, mlfl
 
 
 def test_worker_death_restores_from_last_checkpoint(tmp_path):
+    """One slot: both teachers train in one worker group, and the second one's worker dies in
+    its last epoch. The retry resumes that model at that epoch, and the first keeps its model."""
     cfg = load(
         [
-            "K=1",
+            "K=2",
             "preset=tiny",
             "train.epochs=2",
+            "train.max_parallel=1",
             "train.inject_failure_epoch=1",
             f"output={tmp_path}",
             f"mlflow.tracking_uri=sqlite:///{tmp_path}/m.db",
@@ -234,11 +237,17 @@ def test_worker_death_restores_from_last_checkpoint(tmp_path):
     )
     manifest = prepare(cfg, data_dir(cfg))
     tracker = Tracker(cfg.mlflow.tracking_uri, "failure", "t", {}, {})
-    (teacher,), _ = train_teachers(cfg, manifest, tracker)
+    teachers, _ = train_teachers(cfg, manifest, tracker)
     assert list(Path(cfg.output, "ray").glob("injected-failure-*"))  # the worker did die
-    assert teacher.metrics["epoch"] == 1
-    steps = [m.step for m in tracker.client.get_metric_history(teacher.run_id, "train_loss")]
-    assert steps == [0, 1]  # epoch 0 ran once: the retry resumed at epoch 1, not from scratch
+    assert len({t.checkpoint for t in teachers}) == 2
+    for teacher in teachers:
+        assert teacher.metrics["epoch"] == 1 and (Path(teacher.checkpoint) / "model.pt").is_file()
+        steps = [m.step for m in tracker.client.get_metric_history(teacher.run_id, "train_loss")]
+        assert steps == [0, 1]  # every epoch ran once: the retry resumed at the failed one
+        assert tracker.client.get_run(teacher.run_id).info.status == "FINISHED"
+    first = torch.load(Path(teachers[0].checkpoint) / "model.pt", weights_only=True)
+    second = torch.load(Path(teachers[1].checkpoint) / "model.pt", weights_only=True)
+    assert any(not torch.equal(first[k], second[k]) for k in first)  # two models, not one
 
 
 @pytest.mark.parametrize(

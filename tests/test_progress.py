@@ -87,6 +87,33 @@ def test_worker_reports_reach_plain_lines():
     assert "\x1b[" not in out.getvalue()  # no terminal codes in a log file
 
 
+@ray.remote
+def _queue(first, second):
+    """A worker group training two models in turn, as `training.train_loop` does."""
+    for progress in (first, second):
+        progress.start(total_steps=4, epochs=1, first_epoch=0, rank=0)
+        progress.epoch(0, {"train_loss": 1.5, "val_minADE": 3.25})
+
+
+@pytest.mark.ray
+@pytest.mark.usefixtures("local_ray")
+def test_a_queued_model_starts_and_ends_when_its_worker_says():
+    out = io.StringIO()
+    with Display(out, interval=60.0) as display, display.stage("2/5 teachers"):
+        for name in ("teacher#0", "teacher#2"):
+            display.queued(name)
+        display.running("teacher#0")  # the driver starts the queue; the worker says the rest
+        ray.get(_queue.remote(display.reporter("teacher#0"), display.reporter("teacher#2")))
+        deadline = time.monotonic() + 30
+        while out.getvalue().count(" trained ") < 2 and time.monotonic() < deadline:
+            time.sleep(0.5)
+    lines = [ln.split() for ln in out.getvalue().splitlines()]
+    assert ["teacher#2", "started"] in lines
+    trained = [ln for ln in lines if ln[1:2] == ["trained"]]
+    assert [ln[0] for ln in trained] == ["teacher#0", "teacher#2"], lines
+    assert all(ln[2:6] == ["loss", "1.500", "val", "minADE"] for ln in trained)
+
+
 def test_terminal_block_is_redrawn_in_place_with_prints_above():
     term = Terminal()
     with Display(term) as display, display.stage("3/5 ensemble"):
