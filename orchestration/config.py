@@ -135,7 +135,7 @@ class Reduction:
 
     method: str = "aggregate"  # aggregate (MultiPath++), endpoint_nms, top; all (eval: none)
     threshold: float = 2.0  # aggregation neighbour distance [m]
-    iterations: int = 8  # refinement iterations
+    iterations: int = 2  # refinement iterations
     refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
     variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
 
@@ -149,7 +149,7 @@ class EnsembleConfig:
     num_modes: int = 6  # M_T
     method: str = "aggregate"  # aggregate (MultiPath++), endpoint_nms, top
     threshold: float = 2.0  # aggregation neighbour distance [m]
-    iterations: int = 8  # refinement iterations
+    iterations: int = 2  # refinement iterations (chosen on the synthetic study's val: README)
     refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
     variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
     actors: int = 2  # Ray Data actor pool size
@@ -237,7 +237,7 @@ class Config:
             {"preset": "none"},
         ]
     )
-    K: int = 4  # number of teachers
+    K: int = 2  # number of teachers (2 keeps the default run within 10 minutes on 2 CPUs)
     seed: int = 0  # base seed; teacher i uses seeds[i], or seed + i when seeds is empty
     seeds: list[int] = field(default_factory=list)  # explicit teacher seeds (K <= len)
     output: str = "runs"  # everything the job writes goes under here (local path or URI)
@@ -322,12 +322,14 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
     },
-    # The scaling study of the README on the synthetic world (1 h 30 min measured on 2 shared CPUs):
-    # K=8 CPU teachers, students from 1, 4 and 8 of them, two seeds of every student and of the
-    # baseline, each ensemble size over 4 teacher subsets, and the appendix's ablations.
+    # The scaling study of the README on the synthetic world: K=8 CPU teachers of ~600 steps
+    # (the default run's budget per model), students from 1, 4 and 8 of them, two seeds of every
+    # main student and of the baseline, each ensemble size over 4 teacher subsets, and the
+    # appendix's ablations (aggregation: threshold, iterations, refinement, variance).
     "study": {
         "K": 8,
         "data": {"num_scenes": 1000, "val_fraction": 0.2},
+        "train": {"epochs": 6},
         "distill": {"from_sizes": [1, 4, 8]},
         "scaling": {
             "sizes": [1, 2, 4, 8],
@@ -338,6 +340,8 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
             "mappings": ["6/6/1:1", "16/6", "16/16/1:1", "16/16"],
             "thresholds": [1, 2, 4],
             "iterations": [0, 2, 8],
+            "refines": ["em", "none"],
+            "variances": ["total"],
         },
     },
     # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics), sized to run the five held-out

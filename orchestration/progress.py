@@ -208,7 +208,9 @@ class Display:
     def done(self, name: str, metrics: dict[str, float], failed: bool = False) -> None:
         with self._lock:
             row = self._rows.setdefault(name, {"started": time.time()})
-            row.update(state="failed" if failed else "done", ended=time.time())
+            # a model that ended inside its queue keeps that time, not the queue's end
+            ended = row.get("ended", time.time()) if row.get("state") == "trained" else time.time()
+            row.update(state="failed" if failed else "done", ended=ended)
             if "train_loss" in metrics:
                 row["loss"] = metrics["train_loss"]
             if "val_minADE" in metrics:

@@ -62,7 +62,7 @@ def test_every_model_preset_is_valid(name):
         ("scaling.w_vars=[-1]", "scaling.w_vars"),
         ("scaling.mappings=[6-6]", "scaling.mappings"),
         ("scaling.mappings=[6/16/1:1]", "scaling.mappings"),  # 1:1 needs M_T == N_S
-        ("scaling.mappings=[65/6]", "scaling.mappings"),  # > K * N_T = 64
+        ("scaling.mappings=[65/6]", "scaling.mappings"),  # > K * N_T = 32
         ("scaling.mappings=[6/4]", "scaling.mappings"),  # fewer modes than eval reads
         ("scaling.thresholds=[0]", "scaling.thresholds"),
         ("scaling.iterations=[-1]", "scaling.iterations"),

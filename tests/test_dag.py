@@ -256,7 +256,7 @@ def test_worker_death_restores_from_last_checkpoint(tmp_path):
         ("K=0", "K"),
         ("seeds=[1,2]", "K"),  # K=4 teachers but two seeds
         ("no_such_key=1", "no_such_key"),
-        ("ensemble.num_modes=65", "ensemble.num_modes"),  # > K * N_T = 4 * 16
+        ("ensemble.num_modes=65", "ensemble.num_modes"),  # > K * N_T = 2 * 16
         ("distill.form=one_to_one", "distill.form"),  # N_S = 6 != M_T = 8 below
         ("output=s3://motion-distill-test/run", "mlflow.tracking_uri"),  # where would runs go?
         # no network here: the bucket does not answer

@@ -1,15 +1,15 @@
 K: 8
 seed: 0
 seeds: []
-output: /work/main/runs/study
+output: /tmp/study
 data:
   name: synthetic
   root: ''
   history_steps: 11
   future_steps: 80
   dt: 0.1
-  max_agents: 32
-  max_polylines: 96
+  max_agents: 16
+  max_polylines: 64
   points_per_polyline: 16
   max_lights: 8
   max_targets: 8
@@ -44,11 +44,12 @@ student:
   dropout: 0.0
   log_std_bound: 5.0
 train:
-  epochs: 3
+  epochs: 6
   batch_size: 64
-  lr: 0.001
+  lr: 0.004
+  warmup_steps: 100
   weight_decay: 0.01
-  grad_clip: 1.0
+  grad_clip: 0.25
   val_examples: 512
   num_workers: 1
   cpus_per_worker: 1.0
@@ -64,6 +65,8 @@ ensemble:
   method: aggregate
   threshold: 2.0
   iterations: 8
+  refine: kmeans
+  variance: members
   actors: 2
   cpus_per_actor: 0.5
   gpus_per_actor: 0.0
@@ -116,6 +119,11 @@ scaling:
   - 0
   - 2
   - 8
+  refines:
+  - em
+  - none
+  variances:
+  - total
   scenes:
   - eth
   - hotel
@@ -128,3 +136,4 @@ mlflow:
 ray:
   address: ''
   num_cpus: 0
+  verbose: false
