@@ -347,7 +347,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
     # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics), sized to run the five held-out
     # scenes on 2 CPUs in well under an hour: `python -m orchestration.loo preset=study_eth_ucy`.
     # Teachers of the `student` size (~30k windows per scene), students `tiny`; seed noise is
-    # read from the 4 teachers and the ensemble subsets (one seed per student).
+    # read from the 4 teachers, the ensemble subsets and 2 seeds of each student and baseline.
     "study_eth_ucy": {
         "defaults": [
             {"override /data": "eth_ucy"},
@@ -362,7 +362,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "ensemble": {"num_modes": 20, "threshold": 0.5},
         "eval": {"best_of": 20},
         "distill": {"from_sizes": [1, 4]},
-        "scaling": {"sizes": [1, 2, 4], "subsets": 2, "thresholds": [0.25, 0.5, 1]},
+        "scaling": {"sizes": [1, 2, 4], "subsets": 2, "seeds": 2, "thresholds": [0.25, 0.5, 1]},
     },
 }
 
