@@ -254,7 +254,7 @@ def test_worker_death_restores_from_last_checkpoint(tmp_path):
     ("override", "key"),
     [
         ("K=0", "K"),
-        ("seeds=[1,2]", "K"),  # K=4 teachers but two seeds
+        ("seeds=[1]", "K"),  # K=2 teachers but one seed
         ("no_such_key=1", "no_such_key"),
         ("ensemble.num_modes=65", "ensemble.num_modes"),  # > K * N_T = 2 * 16
         ("distill.form=one_to_one", "distill.form"),  # N_S = 6 != M_T = 8 below

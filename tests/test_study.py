@@ -28,8 +28,10 @@ def test_subsets_are_distinct_disjoint_first(n, size, count):
 def test_default_plan_is_one_student_and_the_powers_of_two():
     cfg = load([])
     (plan,) = students(cfg)
-    assert (plan.name, plan.size, plan.sweep) == ("student-K=4#0", 4, "")
-    assert [r.name for r in readings(cfg)] == ["ensemble-K=1#0", "ensemble-K=2#0", "ensemble-K=4#0"]
+    assert (plan.name, plan.size, plan.sweep) == (f"student-K={cfg.K}#0", cfg.K, "")
+    assert [r.name for r in readings(cfg)] == ["ensemble-K=1#0", "ensemble-K=2#0"]
+    five = [r.name for r in readings(load(["K=5"]))]
+    assert five == [f"ensemble-K={k}#0" for k in (1, 2, 4, 5)]  # powers of two, then K
 
 
 def test_study_plan_covers_every_sweep():
