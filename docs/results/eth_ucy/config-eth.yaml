@@ -1,7 +1,7 @@
 K: 4
 seed: 0
 seeds: []
-output: /work/main/runs/eth_ucy/eth
+output: /tmp/ethucy/eth
 data:
   name: eth_ucy
   root: /work/shared/data/eth_ucy
@@ -14,7 +14,7 @@ data:
   max_lights: 1
   max_targets: 64
   shard_size: 4096
-  num_scenes: 600
+  num_scenes: 2000
   val_fraction: 0.1
   seed: 0
   on_error: raise
@@ -46,9 +46,10 @@ student:
 train:
   epochs: 2
   batch_size: 64
-  lr: 0.001
+  lr: 0.004
+  warmup_steps: 100
   weight_decay: 0.01
-  grad_clip: 1.0
+  grad_clip: 0.25
   val_examples: 512
   num_workers: 1
   cpus_per_worker: 1.0
@@ -63,7 +64,9 @@ ensemble:
   num_modes: 20
   method: aggregate
   threshold: 0.5
-  iterations: 8
+  iterations: 2
+  refine: kmeans
+  variance: members
   actors: 2
   cpus_per_actor: 0.5
   gpus_per_actor: 0.0
@@ -91,7 +94,7 @@ scaling:
   - 2
   - 4
   subsets: 2
-  seeds: 1
+  seeds: 2
   taus: []
   w_vars: []
   mappings: []
@@ -100,13 +103,16 @@ scaling:
   - 0.5
   - 1.0
   iterations: []
+  refines: []
+  variances: []
   scenes:
   - eth
   - hotel
   - univ
 mlflow:
-  tracking_uri: sqlite:////work/main/runs/eth_ucy/mlflow.db
+  tracking_uri: sqlite:////tmp/ethucy/mlflow.db
   experiment: motion-distill
 ray:
   address: ''
   num_cpus: 0
+  verbose: false
