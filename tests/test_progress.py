@@ -57,6 +57,13 @@ def test_model_line_reads_steps_loss_val_and_eta():
     assert "done" in done and "1:01" in done and "ETA" not in done
 
 
+def _wait_for(done, seconds: float = 30) -> None:
+    """Polls `done()` until it holds or `seconds` pass (the display merges reports every 1 s)."""
+    deadline = time.monotonic() + seconds
+    while not done() and time.monotonic() < deadline:
+        time.sleep(0.5)
+
+
 @ray.remote
 def _worker(progress):
     """What training.py does with the handle, in a Ray worker."""
@@ -74,9 +81,7 @@ def test_worker_reports_reach_plain_lines():
         display.queued("teacher#0")
         display.running("teacher#0")
         ray.get(_worker.remote(display.reporter("teacher#0")))
-        deadline = time.monotonic() + 30
-        while "val minADE 7.250" not in out.getvalue() and time.monotonic() < deadline:
-            time.sleep(0.5)
+        _wait_for(lambda: "val minADE 7.250" in out.getvalue())
         display.done("teacher#0", {"train_loss": 2.5, "val_minADE": 7.25})
     lines = out.getvalue().splitlines()
     assert lines[0] == "[2/5 teachers] ..." and lines[-1].startswith("[2/5 teachers] done in ")
@@ -104,9 +109,7 @@ def test_a_queued_model_starts_and_ends_when_its_worker_says():
             display.queued(name)
         display.running("teacher#0")  # the driver starts the queue; the worker says the rest
         ray.get(_queue.remote(display.reporter("teacher#0"), display.reporter("teacher#2")))
-        deadline = time.monotonic() + 30
-        while out.getvalue().count(" trained ") < 2 and time.monotonic() < deadline:
-            time.sleep(0.5)
+        _wait_for(lambda: out.getvalue().count(" trained ") >= 2)
     lines = [ln.split() for ln in out.getvalue().splitlines()]
     assert ["teacher#2", "started"] in lines
     trained = [ln for ln in lines if ln[1:2] == ["trained"]]
