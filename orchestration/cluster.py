@@ -36,15 +36,21 @@ _PASSED_ENV = (
     "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S",
     "RAY_USAGE_STATS_ENABLED",
 )
+# Ports a local Ray instance takes by default for its other components (GCS, dashboard, the
+# dashboard agent's HTTP server): a dashboard port equal to one of them makes `ray.init` fail.
+_RAY_DEFAULT_PORTS = frozenset({6379, 8265, 52365})
 # Driver-side loggers whose console output is Ray's or MLflow's bookkeeping (INFO lines).
 _QUIET_LOGGERS = ("ray", "ray.data", "ray.train", "ray.tune", "mlflow")
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def free_port(avoid: frozenset[int] = frozenset()) -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now and that is not in `avoid`."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in avoid:
+            return port
 
 
 def _worker_env(verbose: bool) -> dict[str, str]:
@@ -103,7 +109,7 @@ def _start_local(num_cpus: int | None, env: dict[str, str], common: dict[str, An
     # The port is chosen before Ray binds it; if something takes it in between, Ray moves to
     # another port and the workers' address would be wrong: start again.
     for _ in range(3):
-        port = free_port()
+        port = free_port(avoid=_RAY_DEFAULT_PORTS)
         api = {"RAY_API_SERVER_ADDRESS": f"http://127.0.0.1:{port}"}
         ctx = ray.init(
             address="local",
