@@ -1,4 +1,4 @@
-"""Planar helpers shared by the WOMD metrics: heading frames and angle wrapping."""
+"""Planar helpers shared by the WOMD metrics: heading frames, angle wrapping, speeds."""
 
 from __future__ import annotations
 
@@ -27,3 +27,10 @@ def to_heading_frame(
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
     """Wraps angles in radians into ``[-pi, pi)``, elementwise, same shape."""
     return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def future_speed(xy: torch.Tensor, dt: float) -> torch.Tensor:
+    """Speeds ``[B, T]`` of future positions ``[B, T, 2]`` in an agent frame (the current
+    position at the origin), by finite differences: the first step from the origin."""
+    prev = torch.cat([torch.zeros_like(xy[:, :1]), xy[:, :-1]], 1)
+    return (xy - prev).norm(dim=-1) / dt

@@ -12,7 +12,7 @@ from enum import IntEnum
 
 import torch
 
-from metrics.geometry import to_heading_frame, wrap_angle
+from metrics.geometry import future_speed, to_heading_frame, wrap_angle
 
 MAX_SPEED_FOR_STATIONARY = 2.0  # m/s, over the start and end states
 MAX_DISPLACEMENT_FOR_STATIONARY = 3.0  # m
@@ -88,3 +88,36 @@ def classify_trajectory(
     kind = torch.where(heading_change.abs() < MAX_ABS_HEADING_DIFF_FOR_STRAIGHT, straight, kind)
     kind = torch.where(stationary, TrajectoryType.STATIONARY, kind)
     return torch.where(last >= 0, kind, UNCLASSIFIED).to(torch.int64)
+
+
+def classify_agent_frame(
+    fut_xy: torch.Tensor,
+    fut_valid: torch.Tensor,
+    fut_heading: torch.Tensor,
+    current_vel: torch.Tensor,
+    dt: float,
+) -> torch.Tensor:
+    """`classify_trajectory` for examples in the target's frame (at the origin, facing +x), as
+    the scored examples are; future speeds by finite differences, as the WOMD report takes them.
+
+    Args:
+        fut_xy: Future positions ``[B, T, 2]``.
+        fut_valid: Future validity ``[B, T]``.
+        fut_heading: Future headings ``[B, T]`` (radians, in the same frame).
+        current_vel: Velocity at the current time ``[B, 2]``.
+        dt: Seconds per step.
+
+    Returns:
+        ``TrajectoryType`` values ``[B]`` (int64), ``UNCLASSIFIED`` without a valid future step.
+    """
+    f64 = torch.float64
+    zeros = torch.zeros(len(fut_xy), dtype=f64, device=fut_xy.device)
+    return classify_trajectory(
+        fut_xy.to(f64),
+        fut_valid.bool(),
+        fut_heading.to(f64),
+        future_speed(fut_xy.to(f64), dt),
+        torch.zeros_like(fut_xy[:, 0], dtype=f64),
+        zeros,
+        current_vel.to(f64).norm(dim=-1),
+    )

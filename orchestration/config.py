@@ -70,6 +70,9 @@ class DataConfig:
     split: str = "train"  # the split a data.root without train/val/test subfolders becomes
     allow_missing_future: bool = False  # keep scenarios without future steps (test split)
     map_spacing: float = 1.0  # av2, womd: metres between resampled map polyline points
+    # training, not preparing: the share of turn and U-turn examples read twice per epoch (the
+    # paper's 5% for WOMD; scenes/oversample.py)
+    oversample: float = 0.05
 
     def sizes(self) -> SceneSizes:
         """The example sizes this config implies."""
@@ -90,7 +93,7 @@ DATA_PRESETS: dict[str, DataConfig] = {
     # 800 steps (val minADE 2.13 vs 2.17 m), at 1.45x the examples/s (benchmarks/bench_learning).
     "synthetic": DataConfig(max_agents=16, max_polylines=64),
     "womd": DataConfig(name="womd", max_targets=8, max_lights=16),
-    "av2": DataConfig(name="av2", history_steps=50, future_steps=60, max_lights=1),
+    "av2": DataConfig(name="av2", history_steps=50, future_steps=60, max_lights=1, oversample=0.0),
     "eth_ucy": DataConfig(
         name="eth_ucy",
         history_steps=8,
@@ -101,8 +104,19 @@ DATA_PRESETS: dict[str, DataConfig] = {
         points_per_polyline=2,
         max_lights=1,
         max_targets=64,
+        oversample=0.0,
     ),
 }
+
+
+def prepared_settings(data: DataConfig) -> dict[str, Any]:
+    """The data settings that shape the prepared examples: all but the training-time ones."""
+    return {k: v for k, v in asdict(data).items() if k != "oversample"}
+
+
+def data_fingerprint(data: DataConfig) -> str:
+    """The key of the prepared examples (a changed `data.oversample` reuses them)."""
+    return fingerprint(prepared_settings(data))
 
 
 @dataclass
@@ -444,6 +458,7 @@ def validate(cfg: Config) -> Config:
         f"must be a plain folder name (letters, digits, _ or -), got {d.split!r}",
     )
     _check(d.map_spacing > 0, "data.map_spacing", f"must be > 0, got {d.map_spacing}")
+    _check(0 <= d.oversample <= 1, "data.oversample", f"must be in [0, 1], got {d.oversample}")
     _check_pipeline(cfg)
     if isinstance(cfg, ExportConfig):
         _check_export(cfg.export)

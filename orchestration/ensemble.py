@@ -3,7 +3,8 @@
 An actor pool streams the train shards; each actor loads the K teacher checkpoints once,
 predicts, tempers each teacher's weights with tau, mixes with w_k and reduces the K*N_T modes to
 M_T (MultiPath++ aggregation by default). Output: distillation shards = the example columns the
-student reads plus `teacher_logits [M_T]`, `teacher_mean [M_T, T, 2]`, `teacher_log_std`.
+student reads (and those its oversampling classifies by) plus `teacher_logits [M_T]`,
+`teacher_mean [M_T, T, 2]`, `teacher_log_std`.
 An actor holds one batch at a time, so its memory depends on batch size and K, not on the data.
 """
 
@@ -24,12 +25,15 @@ from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
 from orchestration.config import EnsembleConfig, Reduction, fingerprint
 from orchestration.fanout import map_split
+from orchestration.oversampling import CLASSIFY_KEYS
 from orchestration.trainers import Trained
 from orchestration.training import TARGET_KEYS, TEACHER_KEYS
 from scenes.shards import collate, filesystem, read_json, write_json
 
 # Knobs of how the stage runs, not of what it computes.
 _NOT_RESULT = ("actors", "cpus_per_actor", "gpus_per_actor", "batch_size")
+# The example columns a distillation shard carries over.
+_CARRIED = list(dict.fromkeys([*INPUT_KEYS, *TARGET_KEYS, *CLASSIFY_KEYS]))
 
 
 def reduce_modes(mixture: TrajectoryMixture, num_modes: int, how: Reduction) -> TrajectoryMixture:
@@ -85,7 +89,8 @@ class EnsembleActor:
 def ensemble_key(e: EnsembleConfig, teachers: list[Trained]) -> str:
     """Distillation targets depend on the teachers and the ensemble settings, nothing else."""
     settings = {k: v for k, v in asdict(e).items() if k not in _NOT_RESULT}
-    return fingerprint({"teachers": [t.key for t in teachers], "ensemble": settings})
+    what = {"teachers": [t.key for t in teachers], "ensemble": settings, "columns": _CARRIED}
+    return fingerprint(what)
 
 
 def build_targets(
@@ -106,7 +111,7 @@ def build_targets(
     fs.delete_dir_contents(path)  # a killed earlier attempt left no manifest: start over
     ds = map_split(
         manifest["splits"]["train"],
-        [*INPUT_KEYS, *TARGET_KEYS],
+        _CARRIED,
         EnsembleActor,
         {"teachers": [t.checkpoint for t in teachers], "cfg": e},
         actors=e.actors,

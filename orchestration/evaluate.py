@@ -19,8 +19,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from metrics import OverlapInputs, WomdAccumulator, WomdConfig
+from metrics import OverlapInputs, TrajectoryType, WomdAccumulator, WomdConfig
 from metrics.displacement import av2_miss, brier_min_fde, min_ade, min_fde
+from metrics.geometry import future_speed
+from metrics.trajectory_type import classify_agent_frame
 from models.ensemble import Ensemble
 from models.flops import forward_flops
 from models.mixture import TrajectoryMixture
@@ -43,6 +45,18 @@ _EVAL_KEYS = (
 )
 
 
+# Per-class means of these metrics over the rarer trajectories (those `data.oversample` targets):
+# `<metric>-left_turn`, `-right_turn`, `-u_turn` (left and right U-turns together), each only
+# where the split has such rows.
+_PER_CLASS = ("minADE", "MR-2m")
+_CLASSES = {
+    "left_turn": (TrajectoryType.LEFT_TURN,),
+    "right_turn": (TrajectoryType.RIGHT_TURN,),
+    "u_turn": (TrajectoryType.LEFT_U_TURN, TrajectoryType.RIGHT_U_TURN),
+}
+_TYPE_COLUMN = "|trajectory_type"
+
+
 @dataclass(frozen=True)
 class EvalSpec:
     """What the evaluation actor scores (picklable)."""
@@ -59,12 +73,6 @@ class EvalSpec:
 def womd_config(dt: float) -> WomdConfig | None:
     """The official WOMD metric settings for 10 Hz data; None otherwise (e.g. ETH/UCY)."""
     return WomdConfig() if abs(dt - 0.1) < 1e-9 else None
-
-
-def _speed(xy: torch.Tensor, first: torch.Tensor, dt: float) -> torch.Tensor:
-    """Speeds `[B, T]` from positions by finite differences (the first step from `first`)."""
-    prev = torch.cat([first[:, None], xy[:, :-1]], 1)
-    return (xy - prev).norm(dim=-1) / dt
 
 
 class EvalActor:
@@ -102,7 +110,9 @@ class EvalActor:
         gt, valid = t["fut_xy"], t["fut_valid"]
         has_future = valid.any(-1)
         s = self.spec
-        out: dict[str, np.ndarray] = {}
+        # one column for all models: each row's trajectory type, for the per-class means
+        kinds = classify_agent_frame(gt, valid, t["fut_heading"], t["hist_vel"][:, -1], self.dt)
+        out: dict[str, np.ndarray] = {_TYPE_COLUMN: kinds.numpy()}
         for name, full, reduce in self._scored(inputs):
             scored = reduce(s.num_modes) if reduce else full
             nan = torch.full_like(has_future, float("nan"), dtype=torch.float32)
@@ -147,7 +157,7 @@ class EvalActor:
             t["fut_heading"],
             current_vel.norm(dim=-1),
             t["agent_type"],
-            gt_speed=_speed(gt, torch.zeros_like(gt[:, 0]), self.dt),
+            gt_speed=future_speed(gt, self.dt),
             overlap=overlap,
         )
         return acc.state()
@@ -210,7 +220,9 @@ def evaluate(
     sums: dict[str, list[np.ndarray]] = defaultdict(list)
     womd: dict[str, WomdAccumulator] = defaultdict(lambda: WomdAccumulator(spec.womd))
     records: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
+    kinds = []
     for batch in ds.iter_batches(batch_size=None, batch_format="numpy"):
+        kinds.append(batch.pop(_TYPE_COLUMN))
         for column, value in batch.items():
             name, kind, *rest = column.split("|")
             if kind == "womd":
@@ -221,9 +233,16 @@ def evaluate(
             womd[name].merge(state)
         records.clear()
     results: dict[str, dict[str, float]] = defaultdict(dict)
+    kind_of_row = np.concatenate(kinds)
     for column, parts in sums.items():
         name, kind = column.split("|")
-        results[name][kind] = float(np.nanmean(np.concatenate(parts)))
+        values = np.concatenate(parts)
+        results[name][kind] = float(np.nanmean(values))
+        if kind in _PER_CLASS:  # a class the split lacks has no value
+            for label, members in _CLASSES.items():
+                rows = values[np.isin(kind_of_row, members) & ~np.isnan(values)]
+                if len(rows):
+                    results[name][f"{kind}-{label}"] = float(rows.mean())
     for name, acc in womd.items():
         results[name].update(acc.compute())
     sample = collate(read_shard(scored["shards"][0]["path"], list(INPUT_KEYS)))

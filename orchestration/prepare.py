@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from orchestration import cluster, prepare_ray
 from orchestration.cli import main
-from orchestration.config import Config, fingerprint
+from orchestration.config import Config, data_fingerprint, prepared_settings
 from scenes import stats, synthetic
 from scenes.shards import ShardWriter, filesystem, iter_batches, read_json, write_json
 
@@ -72,7 +72,8 @@ def prepare(cfg: Config, out: str) -> dict[str, Any]:
         DataError: bad input (real data), before or while reading; no shard of it is left.
     """
     source = None if cfg.data.name == "synthetic" else prepare_ray.plan(cfg.data)
-    key = fingerprint(cfg.data) if source is None else f"{fingerprint(cfg.data)}-{source.digest}"
+    key = data_fingerprint(cfg.data)
+    key = key if source is None else f"{key}-{source.digest}"
     manifest = read_json(f"{out}/manifest.json")
     if manifest is not None and manifest.get("fingerprint") == key:
         if "stats" not in manifest:  # prepared before models were normalised
@@ -100,7 +101,7 @@ def prepare(cfg: Config, out: str) -> dict[str, Any]:
     manifest = {
         "dataset": cfg.data.name,
         "fingerprint": key,
-        "data": asdict(cfg.data),
+        "data": prepared_settings(cfg.data),
         "splits": written,
         "seconds": round(time.perf_counter() - t0, 3),
         "stats": _stats(written, cfg.data.dt),

@@ -29,7 +29,7 @@ from omegaconf import OmegaConf
 
 from orchestration import cluster, qualitative, report
 from orchestration.cli import main
-from orchestration.config import Config, ConfigError, fingerprint, to_dict
+from orchestration.config import Config, ConfigError, data_fingerprint, fingerprint, to_dict
 from orchestration.evaluate import check_split, evaluate
 from orchestration.physics import fit_physics
 from orchestration.prepare import prepare, summary
@@ -44,7 +44,7 @@ from scenes.shards import filesystem, read_json, write_json
 
 
 def _data_name(cfg: Config) -> str:
-    return f"{cfg.data.name}-{fingerprint(cfg.data)}"
+    return f"{cfg.data.name}-{data_fingerprint(cfg.data)}"
 
 
 def data_dir(cfg: Config) -> str:

@@ -13,6 +13,7 @@ from typing import Any
 from losses.distill import DistillConfig as LossConfig
 from orchestration.config import Config
 from orchestration.ensemble import build_targets, ensemble_key
+from orchestration.oversampling import oversampled
 from orchestration.study import StudentPlan
 from orchestration.teachers import gt_job, train_key
 from orchestration.tracking import DataInput, Tracker
@@ -42,6 +43,7 @@ def _launch(
         train_rows=targets["rows"],
         loss=loss,
     )
+    job, oversampling = oversampled(cfg, job, f"distill/{targets['key']}")
     tags = {
         "K": plan.size,
         "form": d.form,
@@ -58,7 +60,7 @@ def _launch(
         job,
         "student",
         tags,
-        params={"w_gt": d.w_gt, "w_var": d.w_var},
+        params={"w_gt": d.w_gt, "w_var": d.w_var, **oversampling},
         inputs=[distilled],
         # the main students become versions of one registered model; the ablations do not
         register="" if plan.sweep else f"{cfg.mlflow.experiment}-student",

@@ -11,6 +11,7 @@ from typing import Any
 
 from models.presets import WayformerConfig
 from orchestration.config import Config, ConfigError, fingerprint
+from orchestration.oversampling import oversampled
 from orchestration.tracking import Tracker
 from orchestration.trainers import Launch, Trained, failure_marker, fit_all
 from orchestration.training import TrainJob
@@ -36,6 +37,8 @@ def train_key(
     tiny preset), since they run at the same time under names built from the key.
     """
     train = {k: v for k, v in asdict(cfg.train).items() if k not in _NOT_LEARNING}
+    # only when on, so the keys of runs without oversampling stay what they were
+    oversample = {"oversample": cfg.data.oversample} if cfg.data.oversample else {}
     return fingerprint(
         {
             "role": role,
@@ -43,6 +46,7 @@ def train_key(
             "model": asdict(model),
             "train": train,
             "seed": seed,
+            **oversample,
             **extra,
         }
     )
@@ -93,8 +97,8 @@ def baseline_launches(cfg: Config, manifest: dict[str, Any]) -> list[Launch]:
     for r in range(cfg.scaling.seeds):
         seed = cfg.seed + r
         key = train_key(cfg, "baseline", manifest["fingerprint"], cfg.student, seed)
-        job = gt_job(cfg, manifest, cfg.student, seed)
-        out.append(Launch(f"baseline#{r}", key, job, "baseline", {"seed": seed}))
+        job, params = oversampled(cfg, gt_job(cfg, manifest, cfg.student, seed), "examples")
+        out.append(Launch(f"baseline#{r}", key, job, "baseline", {"seed": seed}, params))
     return out
 
 
@@ -110,12 +114,12 @@ def train_teachers(
     launches = []
     for i, seed in enumerate(cfg.teacher_seeds()):
         key = train_key(cfg, "teacher", data_key, cfg.model, seed)
-        job = gt_job(cfg, manifest, cfg.model, seed)
+        job, params = oversampled(cfg, gt_job(cfg, manifest, cfg.model, seed), "examples")
         if i == cfg.K - 1 and cfg.train.inject_failure_epoch >= 0:
             job.fail_marker, job.fail_epoch = (
                 failure_marker(cfg.output, key),
                 cfg.train.inject_failure_epoch,
             )
-        launches.append(Launch(f"teacher#{i}", key, job, "teacher", {"seed": seed}))
+        launches.append(Launch(f"teacher#{i}", key, job, "teacher", {"seed": seed}, params))
     done = fit_all([*launches, *alongside], cfg.train, cfg.output, tracker)
     return done[: cfg.K], done[cfg.K :]

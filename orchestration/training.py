@@ -58,7 +58,8 @@ class TrainJob:
         epochs, batch_size, lr, warmup_steps, weight_decay, grad_clip, torch_threads: from
             `TrainConfig`.
         train_paths: Example shards (gt) or distillation shards (distill).
-        train_rows: Rows in the training set (for the schedule's length).
+        train_rows: Rows read per epoch, duplicates included (for the schedule's length).
+        repeat: Rows of `train_paths` read twice per epoch (rare-trajectory oversampling).
         val_paths: Example shards scored after each epoch.
         val_examples: How many val examples to score.
         eval_modes: Modes the val minADE/minFDE read (aggregated down to).
@@ -86,6 +87,7 @@ class TrainJob:
     val_examples: int
     eval_modes: int
     train_paths: list[str] = field(default_factory=list)
+    repeat: dict[str, np.ndarray] = field(default_factory=dict)
     loss: LossConfig | None = None
     run: RunRef | None = None
     progress: Progress = field(default_factory=Progress)
@@ -104,6 +106,7 @@ def _train_batches(job: TrainJob, epoch: int) -> Iterator[dict[str, torch.Tensor
         rank=ctx.get_world_rank(),
         world_size=ctx.get_world_size(),
         drop_last=True,
+        repeat=job.repeat,
     )
 
 

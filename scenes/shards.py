@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -185,11 +185,13 @@ def iter_batches(
     rank: int = 0,
     world_size: int = 1,
     drop_last: bool = False,
+    repeat: Mapping[str, np.ndarray] | None = None,
 ) -> Iterator[dict[str, torch.Tensor]]:
     """Streams collated torch batches from shard files, one shard in memory at a time.
 
     With a seed, shard order and rows within each shard are shuffled (a new seed per epoch gives
     a new order); `rank`/`world_size` give each data-parallel worker a disjoint share of rows.
+    Rows named in `repeat` are read twice (oversampling), shuffled in with the rest.
 
     Args:
         paths: Shard files (local or URIs).
@@ -199,14 +201,18 @@ def iter_batches(
         rank: This worker's index.
         world_size: Number of data-parallel workers.
         drop_last: Drop the final short batch (keeps batch statistics steady in training).
+        repeat: shard path -> row indices to read a second time.
     """
     rng = np.random.default_rng(seed) if seed is not None else None
     order = list(paths) if rng is None else [paths[i] for i in rng.permutation(len(paths))]
     carry: dict[str, np.ndarray] | None = None
     for path in order:
         shard = read_shard(path, columns)
-        n = len(next(iter(shard.values())))
-        idx = np.arange(n) if rng is None else rng.permutation(n)
+        idx = np.arange(len(next(iter(shard.values()))))
+        if repeat and path in repeat:
+            idx = np.concatenate([idx, np.asarray(repeat[path], dtype=np.int64)])
+        if rng is not None:
+            idx = rng.permutation(idx)
         idx = idx[rank::world_size]
         shard = {k: v[idx] for k, v in shard.items()}
         if carry is not None:

@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from models.presets import PRESETS
-from orchestration.config import DATA_PRESETS, ConfigError, load
+from orchestration.config import DATA_PRESETS, ConfigError, data_fingerprint, load
 
 
 def test_defaults_and_presets_compose():
@@ -28,6 +28,15 @@ def test_defaults_and_presets_compose():
 def test_every_data_preset_is_valid(name):
     cfg = load([f"data={name}", "data.root=/somewhere"])
     assert cfg.data.name == name
+
+
+def test_oversampling_is_the_papers_for_womd_and_synthetic_off_for_the_others_and_not_prepared():
+    rates = {name: load([f"data={name}", "data.root=/r"]).data.oversample for name in DATA_PRESETS}
+    assert rates == {"synthetic": 0.05, "womd": 0.05, "av2": 0.0, "eth_ucy": 0.0}
+    # the prepared examples do not depend on it: another rate reuses them
+    keys = {data_fingerprint(load([f"data.oversample={r}"]).data) for r in (0, 0.05, 1)}
+    assert len(keys) == 1
+    assert data_fingerprint(load(["data.num_scenes=50"]).data) not in keys
 
 
 @pytest.mark.parametrize("name", list(PRESETS))
@@ -53,6 +62,7 @@ def test_every_model_preset_is_valid(name):
         ("data.val_fraction=1.0", "data.val_fraction"),
         ("data.on_error=ignore", "data.on_error"),
         ("data.dt=-0.1", "data.dt"),
+        ("data.oversample=1.5", "data.oversample"),
         ("data=av2", "data.root"),
         ("scaling.sizes=[5]", "scaling.sizes"),  # > K=4
         ("distill.from_sizes=[0]", "distill.from_sizes"),

@@ -78,6 +78,7 @@ def test_every_stage_leaves_its_output(tiny_study):
     logits = np.stack(table.column("teacher_logits").to_numpy(zero_copy_only=False))
     assert logits.shape == (main["rows"], cfg.ensemble.num_modes)
     assert set(TEACHER_KEYS) <= set(table.column_names)
+    assert "fut_heading" in table.column_names  # what the students' oversampling classifies by
     # 5. evaluate: finite metrics for every model and reading, rel-FLOPs
     res = done["results"]
     trained = {"teacher#0", "teacher#1", "baseline#0", "baseline#1", *STUDENTS}
@@ -88,6 +89,15 @@ def test_every_stage_leaves_its_output(tiny_study):
     for name in ("ensemble-K=2#0", "student-K=2#0"):
         for key in ("minADE", "minFDE", "NLL", "brier-minFDE", "mAP/avg", "MissRate/avg"):
             assert math.isfinite(res[name][key]), (name, key)
+    # per-class means over the rarer trajectories, for the classes the split has
+    student = res["student-K=2#0"]
+    per_class = {k for k in student if k.endswith(("_turn", "-u_turn"))}
+    assert {"minADE-left_turn", "MR-2m-left_turn"} <= per_class
+    assert per_class <= {
+        f"{m}-{c}" for m in ("minADE", "MR-2m") for c in ("left_turn", "right_turn", "u_turn")
+    }
+    assert all(math.isfinite(student[k]) for k in per_class)
+    assert student["minADE-left_turn"] != student["minADE"]
     # all K*N = 16 modes: more than the WOMD report reads (6), so only the displacement metrics
     assert math.isfinite(res["ensemble-all#0"]["minADE"]) and "mAP/avg" not in res["ensemble-all#0"]
     assert res["ensemble-K=2#0"]["rel-FLOPs"] == 2.0 and res["teacher#0"]["rel-FLOPs"] == 1.0
@@ -145,6 +155,8 @@ def test_mlflow_run_tree(tiny_study, mlflow_server):
         else:
             assert {"seed", "num_modes", "epochs", "train_steps", "checkpoint"} <= set(p), name
             assert int(p["train_steps"]) > 0 and "model_uri" in r.data.tags, name
+            # the synthetic world's default: turns and U-turns oversampled, counts recorded
+            assert p["oversample"] == "0.05" and p["oversampled"].startswith("left_turn "), name
         if r.data.tags["stage"] == "student":
             assert {"K", "tau", "M_T", "N_S", "form"} <= set(p), name
             assert len(r.data.tags["teacher_runs"].split(",")) == int(p["K"]), name
