@@ -254,6 +254,9 @@ class Config:
     K: int = 2  # number of teachers (2 keeps the default run within 10 minutes on 2 CPUs)
     seed: int = 0  # base seed; teacher i uses seeds[i], or seed + i when seeds is empty
     seeds: list[int] = field(default_factory=list)  # explicit teacher seeds (K <= len)
+    # a heterogeneous ensemble: `preset[:modes][*count]` per entry, counts summing to K (e.g.
+    # K=3 teachers=[cpu_teacher*2,student:16]); empty: K copies of `model`
+    teachers: list[str] = field(default_factory=list)
     output: str = "runs"  # everything the job writes goes under here (local path or URI)
     data: DataConfig = MISSING
     model: WayformerConfig = MISSING  # the teacher
@@ -269,6 +272,19 @@ class Config:
     def teacher_seeds(self) -> list[int]:
         """The K teachers' seeds."""
         return list(self.seeds[: self.K]) if self.seeds else [self.seed + i for i in range(self.K)]
+
+    def teacher_models(self) -> list[WayformerConfig]:
+        """The K teachers' architectures: `teachers` expanded, or `model` K times."""
+        if not self.teachers:
+            return [self.model] * self.K
+        return [model for text in self.teachers for model in parse_teacher(text)]
+
+    def teacher_labels(self) -> list[str]:
+        """Each teacher's entry of `teachers` without its count (`student:16`); all "" when
+        the teachers are K copies of `model`."""
+        if not self.teachers:
+            return [""] * self.K
+        return [label for text in self.teachers for label in [text.split("*")[0]] * _count(text)]
 
     def eval_sizes(self) -> list[int]:
         """Ensemble sizes to score: `scaling.sizes`, or 1, 2, 4, ... up to and including K."""
@@ -296,6 +312,38 @@ def parse_mapping(text: str) -> tuple[int, int, bool]:
         f"entries are 'M_T/N_S' or 'M_T/N_S/1:1', got {text!r}",
     )
     return int(parts[0]), int(parts[1]), len(parts) == 3
+
+
+def _count(text: str) -> int:
+    _, _, count = text.partition("*")
+    _check(
+        not count or (count.isdigit() and int(count) >= 1),
+        "teachers",
+        f"the count after '*' must be an integer >= 1, got {text!r}",
+    )
+    return int(count) if count else 1
+
+
+def parse_teacher(text: str) -> list[WayformerConfig]:
+    """`"preset"`, `"preset:modes"`, `"preset*count"` or `"preset:modes*count"` -> that many
+    copies of the preset's architecture (with `modes` modes).
+
+    Raises:
+        ConfigError: naming `teachers`.
+    """
+    name, _, modes = text.split("*")[0].partition(":")
+    _check(
+        name in PRESETS,
+        "teachers",
+        f"unknown preset {name!r} in {text!r}; presets: {', '.join(PRESETS)}",
+    )
+    _check(
+        not modes or (modes.isdigit() and int(modes) >= 1),
+        "teachers",
+        f"the modes after ':' must be an integer >= 1, got {text!r}",
+    )
+    model = replace(PRESETS[name], num_modes=int(modes)) if modes else PRESETS[name]
+    return [model] * _count(text)
 
 
 @dataclass
@@ -474,6 +522,12 @@ def _check_pipeline(cfg: Config) -> None:
         f"K={cfg.K} teachers but only {len(cfg.seeds)} seeds in seeds={cfg.seeds}",
     )
     _check(len(set(cfg.teacher_seeds())) == cfg.K, "seeds", "teacher seeds must be distinct")
+    models = cfg.teacher_models()
+    _check(
+        len(models) == cfg.K,
+        "teachers",
+        f"{len(models)} teachers in teachers={cfg.teachers} but K={cfg.K}",
+    )
     for key in ("epochs", "batch_size", "val_examples", "num_workers", "torch_threads"):
         _check(getattr(t, key) >= 1, f"train.{key}", f"must be >= 1, got {getattr(t, key)}")
     _check(t.lr > 0, "train.lr", f"must be > 0, got {t.lr}")
@@ -494,11 +548,11 @@ def _check_pipeline(cfg: Config) -> None:
         "ensemble.weights",
         f"must be non-negative and not all 0, got {e.weights}",
     )
-    n_all = cfg.K * cfg.model.num_modes
+    n_all = sum(m.num_modes for m in cfg.teacher_models())
     _check(
         1 <= e.num_modes <= n_all,
         "ensemble.num_modes",
-        f"M_T={e.num_modes} must be in [1, K*N_T={n_all}]",
+        f"M_T={e.num_modes} must be in [1, {n_all}] (the K teachers' modes)",
     )
     _check(
         e.method in ENSEMBLE_METHODS,
@@ -552,7 +606,7 @@ def _check_pipeline(cfg: Config) -> None:
 
 def _check_study(cfg: Config) -> None:
     """The scaling study's sizes and the ablations' values."""
-    sc, n_all = cfg.scaling, cfg.K * cfg.model.num_modes
+    sc, n_all = cfg.scaling, sum(m.num_modes for m in cfg.teacher_models())
     for key, sizes in (("scaling.sizes", sc.sizes), ("distill.from_sizes", cfg.distill.from_sizes)):
         _check(
             all(1 <= k <= cfg.K for k in sizes),
@@ -587,7 +641,8 @@ def _check_study(cfg: Config) -> None:
         )
     for text in sc.mappings:
         m_t, n_s, one = parse_mapping(text)
-        _check(m_t <= n_all, "scaling.mappings", f"{text!r}: M_T={m_t} > K*N_T={n_all}")
+        too_many = f"{text!r}: M_T={m_t} > the K teachers' {n_all} modes"
+        _check(m_t <= n_all, "scaling.mappings", too_many)
         _check(not one or m_t == n_s, "scaling.mappings", f"{text!r}: 1:1 needs M_T == N_S")
         _check(
             n_s >= cfg.eval.num_modes,

@@ -62,6 +62,7 @@ class EvalSpec:
     """What the evaluation actor scores (picklable)."""
 
     teachers: list[str]  # checkpoints, in teacher order
+    weights: list[float]  # w_k per teacher (`ensemble.weights`); empty: uniform
     models: dict[str, str]  # student and baseline name -> checkpoint
     readings: list[Reading]
     num_modes: int
@@ -99,7 +100,8 @@ class EvalActor:
         for r in s.readings:
             if r.tau not in tempered:
                 tempered[r.tau] = [m.with_temperature(r.tau) for m in members]
-            full = TrajectoryMixture.combine([tempered[r.tau][i] for i in r.members])
+            w = [s.weights[i] for i in r.members] if s.weights else None
+            full = TrajectoryMixture.combine([tempered[r.tau][i] for i in r.members], w)
             reduce = partial(reduce_modes, full, how=r.reduction)
             yield r.name, full, None if r.reduction.method == "all" else reduce
 
@@ -172,14 +174,16 @@ def check_split(manifest: dict[str, Any], split: str) -> None:
 
 
 def model_flops(spec: EvalSpec, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-    """rel-FLOPs per model against one teacher (an ensemble of k counts k teachers)."""
+    """rel-FLOPs per model against the first teacher; an ensemble's are its members' sum."""
     names = list(spec.models)
-    teacher, *models = load_models([spec.teachers[0], *spec.models.values()])
+    models = load_models([*spec.teachers, *spec.models.values()])
     inputs = {k: batch[k] for k in INPUT_KEYS}
-    ref = forward_flops(teacher, inputs)
-    out = {f"teacher#{i}": 1.0 for i in range(len(spec.teachers))}
-    out.update({r.name: float(len(r.members)) for r in spec.readings})
-    out.update({n: forward_flops(m, inputs) / ref for n, m in zip(names, models, strict=True)})
+    flops = [forward_flops(m, inputs) for m in models]
+    k = len(spec.teachers)
+    teachers = [f / flops[0] for f in flops[:k]]
+    out = {f"teacher#{i}": f for i, f in enumerate(teachers)}
+    out.update({r.name: sum(teachers[i] for i in r.members) for r in spec.readings})
+    out.update({n: f / flops[0] for n, f in zip(names, flops[k:], strict=True)})
     return out
 
 
@@ -199,6 +203,7 @@ def evaluate(
     e, ev = cfg.ensemble, cfg.eval
     spec = EvalSpec(
         teachers=[t.checkpoint for t in teachers],
+        weights=list(e.weights),
         models={m.name: m.checkpoint for m in models},
         readings=readings,
         num_modes=ev.num_modes,

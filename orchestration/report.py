@@ -42,6 +42,14 @@ ORANGE, GREEN, GREY = "#F26035", "#009B55", "#777777"
 Results = dict[str, dict[str, float]]
 Summary = dict[str, dict[str, tuple[float, float, int]]]
 
+# The per-class columns (orchestration.evaluate: the rarer trajectories that data.oversample
+# targets), in a table of their own over the Scaling groups.
+CLASS_COLUMNS = tuple(
+    (f"{metric} {label.replace('_', ' ')}", f"{metric}-{label}", True)
+    for label in ("left_turn", "right_turn", "u_turn")
+    for metric in ("minADE", "MR-2m")
+)
+
 # The tables of a study: (title, which groups). The first is the paper's table.
 SECTIONS = (
     (
@@ -129,9 +137,13 @@ def _cell(value: tuple[float, float, int] | None) -> str:
     return f"{mean:.3f} ± {sd:.3f}" if n > 1 else f"{mean:.3f}"
 
 
-def markdown(summary: Summary, title: str = "") -> str:
-    """One table: a row per group, `mean ± sd` over its replicas (seeds or teacher subsets)."""
-    cols = _present(summary)
+def markdown(
+    summary: Summary, title: str = "", columns: tuple[tuple[str, str, bool], ...] = ()
+) -> str:
+    """One table: a row per group, `mean ± sd` over its replicas (seeds or teacher subsets);
+    `columns` (title, key, lower is better) where given, else the paper's that have values."""
+    keys = {k for r in summary.values() for k in r}
+    cols = [c for c in columns if c[1] in keys] if columns else _present(summary)
     head = ["model", "n", *(c[0] for c in cols)]
     lines = [f"**{title}**", ""] if title else []
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -152,6 +164,10 @@ def tables(results: Results) -> str:
         if part:
             floor = {g: m for g, m in summary.items() if is_physics(g)}
             parts.append(markdown({**floor, **part}, title))
+    scaling = {g: m for g, m in summary.items() if SECTIONS[0][1](g) or is_physics(g)}
+    if any(c[1] in m for m in scaling.values() for c in CLASS_COLUMNS):
+        title = "Per class: minADE and MR-2m on left turns, right turns and U-turns"
+        parts.append(markdown(scaling, title, CLASS_COLUMNS))
     return "\n\n".join(parts)
 
 
@@ -168,7 +184,7 @@ def write_csv(results: Results, path: Path) -> None:
 def _size(group: str, full: int) -> float:
     """K of a group on the metric-vs-K panels (the student sits at the K it distilled from)."""
     if group.startswith(("ensemble-K=", "student-K=")):
-        return float(group.split("=")[1])
+        return float(group.split("=")[1].split("-")[0])  # ensemble-K=3-2xa+1xb: 3
     return 1.0 if group in ("teacher", "baseline") else float(full)
 
 

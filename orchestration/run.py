@@ -36,7 +36,7 @@ from orchestration.prepare import prepare, summary
 from orchestration.progress import Display
 from orchestration.report import Results
 from orchestration.student import build_all, train_students
-from orchestration.study import Reading, group_of, main_student, readings, students
+from orchestration.study import Reading, composition, group_of, main_student, readings, students
 from orchestration.teachers import baseline_launches, train_teachers
 from orchestration.tracking import DataInput, Tracker, resolve_uri
 from orchestration.trainers import Trained, model_preset, parallel_slots
@@ -157,14 +157,16 @@ def _group_params(cfg: Config, group: list[Reading], rel_flops: float) -> dict[s
     """What tells an ensemble reading from the others (its replicas differ by teachers only)."""
     r = group[0]
     how = r.reduction
-    scored = cfg.model.num_modes * len(r.members) if how.method == "all" else cfg.eval.num_modes
+    models = cfg.teacher_models()
+    every = sum(models[i].num_modes for i in r.members)
+    scored = every if how.method == "all" else cfg.eval.num_modes
     return {
         "K": len(r.members),
         "tau": r.tau,
         "M_T": scored,
         **{f"reduction.{k}": v for k, v in asdict(how).items()},
         "sweep": r.sweep,
-        "model": model_preset(cfg.model),
+        "model": composition(cfg, r.members) or model_preset(cfg.model),
         "rel-FLOPs": rel_flops,
         "replicas": len(group),
     }

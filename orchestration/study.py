@@ -6,7 +6,9 @@ spread over its replicas is the noise every gain is read against. Groups:
 
     teacher              the K teachers (replica = teacher index)
     ensemble-K=k         k teachers, tempered with eval.tau, mixed, reduced to eval.num_modes;
-                         one replica per teacher subset (disjoint first, then random)
+                         one replica per teacher subset (disjoint first, then random); with
+                         heterogeneous `teachers`, one group per composition of the subset:
+                         ensemble-K=k-<count>x<preset>+<count>x<preset>...
     baseline             the student's architecture trained on the ground truth only
     student-K=k          distilled from the first k teachers (k = 1: self-distillation)
     student-tau=t, student-wvar=w, student-MT=m-NS=n[-1:1]   ablation students (from all K)
@@ -139,15 +141,33 @@ def students(cfg: Config) -> list[StudentPlan]:
     return plans
 
 
+def composition(cfg: Config, members: tuple[int, ...]) -> str:
+    """Which presets a subset of heterogeneous teachers holds, in `teachers` order:
+    `2xcpu_teacher+1xstudent:16`; "" for teachers that are K copies of `model`."""
+    labels = cfg.teacher_labels()
+    counts: dict[str, int] = {}
+    for label in labels:  # every label, in order; then those of the subset counted
+        counts.setdefault(label, 0)
+    for i in members:
+        counts[labels[i]] += 1
+    if not cfg.teachers or len(counts) == 1:
+        return ""
+    return "+".join(f"{n}x{label}" for label, n in counts.items() if n)
+
+
 def readings(cfg: Config) -> list[Reading]:
-    """Every ensemble size over its subsets, and the full ensemble read the ablations' ways."""
+    """Every ensemble size over its subsets (grouped by composition when the teachers are
+    heterogeneous), and the full ensemble read the ablations' ways."""
     e, ev, sc = cfg.ensemble, cfg.eval, cfg.scaling
     how = e.reduction()
-    out = [
-        Reading(f"ensemble-K={k}#{r}", members, ev.tau, how)
-        for k in cfg.eval_sizes()
-        for r, members in enumerate(subsets(cfg.K, k, sc.subsets, cfg.seed))
-    ]
+    out = []
+    for k in cfg.eval_sizes():
+        replicas: dict[str, int] = {}
+        for members in subsets(cfg.K, k, sc.subsets, cfg.seed):
+            mix = composition(cfg, members)
+            group = f"ensemble-K={k}" + (f"-{mix}" if mix else "")
+            replicas[group] = replicas.get(group, -1) + 1
+            out.append(Reading(f"{group}#{replicas[group]}", members, ev.tau, how))
     full = Reading("", tuple(range(cfg.K)), ev.tau, how)
     out += [replace(full, name=f"ensemble-tau={t:g}#0", tau=t, sweep="tau") for t in sc.taus]
     aggregation = [(f"thr={t:g}", {"threshold": t}) for t in sc.thresholds]

@@ -105,16 +105,18 @@ def baseline_launches(cfg: Config, manifest: dict[str, Any]) -> list[Launch]:
 def train_teachers(
     cfg: Config, manifest: dict[str, Any], tracker: Tracker, alongside: Sequence[Launch] = ()
 ) -> tuple[list[Trained], list[Trained]]:
-    """Trains (or reuses) the K teachers, and `alongside` (e.g. baselines) in the same pool.
+    """Trains (or reuses) the K teachers (each of its `teacher_models()` architecture), and
+    `alongside` (e.g. baselines) in the same pool.
 
     Returns:
         The teachers in seed order, and what was trained alongside, in its order.
     """
     data_key = manifest["fingerprint"]
     launches = []
-    for i, seed in enumerate(cfg.teacher_seeds()):
-        key = train_key(cfg, "teacher", data_key, cfg.model, seed)
-        job, params = oversampled(cfg, gt_job(cfg, manifest, cfg.model, seed), "examples")
+    members = zip(cfg.teacher_seeds(), cfg.teacher_models(), strict=True)
+    for i, (seed, model) in enumerate(members):
+        key = train_key(cfg, "teacher", data_key, model, seed)
+        job, params = oversampled(cfg, gt_job(cfg, manifest, model, seed), "examples")
         if i == cfg.K - 1 and cfg.train.inject_failure_epoch >= 0:
             job.fail_marker, job.fail_epoch = (
                 failure_marker(cfg.output, key),

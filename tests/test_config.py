@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from dataclasses import replace
 
 import pytest
 
@@ -39,6 +40,17 @@ def test_oversampling_is_the_papers_for_womd_and_synthetic_off_for_the_others_an
     assert data_fingerprint(load(["data.num_scenes=50"]).data) not in keys
 
 
+def test_a_heterogeneous_ensemble_is_presets_with_counts_and_mode_counts():
+    cfg = load(["K=3", "teachers=[cpu_teacher*2,student:16]", "ensemble.weights=[1,1,2]"])
+    assert cfg.teacher_models() == [PRESETS["cpu_teacher"]] * 2 + [
+        replace(PRESETS["student"], num_modes=16)
+    ]
+    assert cfg.teacher_labels() == ["cpu_teacher", "cpu_teacher", "student:16"]
+    assert load(["K=3"]).teacher_models() == [load([]).model] * 3  # no list: K copies of model
+    with pytest.raises(ConfigError, match=r"^ensemble\.weights: "):  # one w_k per member
+        load(["K=3", "teachers=[cpu_teacher*2,student:16]", "ensemble.weights=[1,1]"])
+
+
 @pytest.mark.parametrize("name", list(PRESETS))
 def test_every_model_preset_is_valid(name):
     assert load([f"model={name}", f"student={name}"]).model == PRESETS[name]
@@ -63,6 +75,10 @@ def test_every_model_preset_is_valid(name):
         ("data.on_error=ignore", "data.on_error"),
         ("data.dt=-0.1", "data.dt"),
         ("data.oversample=1.5", "data.oversample"),
+        ("teachers=[tiny]", "teachers"),  # 1 teacher for K=2
+        ("teachers=[nope*2]", "teachers"),
+        ("teachers=[tiny:0*2]", "teachers"),
+        ("teachers=[tiny*two]", "teachers"),
         ("data=av2", "data.root"),
         ("scaling.sizes=[5]", "scaling.sizes"),  # > K=4
         ("distill.from_sizes=[0]", "distill.from_sizes"),

@@ -109,7 +109,7 @@ def test_every_stage_leaves_its_output(tiny_study):
         assert res["ensemble-all#0"]["minADE"] <= res[t]["minADE"] + 1e-6
     md = (out / "results" / "results.md").read_text()
     assert md.startswith("**Scaling**")
-    for title in ("Temperature", "DistillNLL", "Mapping", "Aggregation"):
+    for title in ("Temperature", "DistillNLL", "Mapping", "Aggregation", "Per class"):
         assert f"**{title}" in md
     assert "| ensemble-K=1 | 2 |" in md and "| student-K=2 | 2 |" in md  # mean ± sd rows
     for png in ("scaling.png", "tau.png", "scenes.png"):
@@ -220,17 +220,28 @@ def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(tiny_study, mlfl
     assert again["run_id"] == done["run_id"] and count() == runs  # the same parent, no new run
     assert [t.run_id for t in again["teachers"]] == [t.run_id for t in done["teachers"]]
 
-    more = run(load([*tiny_study.base, "K=3"]))  # without the study: one student, one baseline
+    # a heterogeneous K=3: the two tiny 8-mode teachers again, and a 4-mode one; without the
+    # study: one student, one baseline
+    more = run(load([*tiny_study.base, "K=3", "teachers=[tiny:8*2,tiny:4]"]))
     assert [t.reused for t in more["teachers"]] == [True, True, False]
     assert [t.key for t in more["teachers"][:2]] == [t.key for t in done["teachers"]]
     assert more["baselines"][0].reused  # the baseline does not depend on K
     assert not more["targets"]["student-K=3#0"]["reused"]  # a new teacher set: new targets
-    assert "ensemble-K=3#0" in more["results"]
+    res = more["results"]
+    mixed = "ensemble-K=3-2xtiny:8+1xtiny:4"
+    assert f"{mixed}#0" in res and "ensemble-K=2-2xtiny:8#0" in res  # one subset per size
+    # 8 + 8 + 4 modes aggregated to 6; the 4-mode teacher costs a little less than the others
+    assert 0.5 < res["teacher#2"]["rel-FLOPs"] < 1.0
+    assert res[f"{mixed}#0"]["rel-FLOPs"] == pytest.approx(2 + res["teacher#2"]["rel-FLOPs"])
+    assert math.isfinite(res["student-K=3#0"]["minADE"])
     assert count("teacher") == teachers + 1  # reused teachers are referenced, not copied
     used = json.loads(client.get_run(more["run_id"]).data.tags["runs"])
     assert used["teacher#0"] == done["teachers"][0].run_id
-    assert set(children(client, more)) >= {"teacher#2", "student-K=3#0", "ensemble-K=3"}
-    assert "teacher#0" not in children(client, more)
+    runs = children(client, more)
+    assert set(runs) >= {"teacher#2", "student-K=3#0", mixed}
+    assert "teacher#0" not in runs
+    assert runs["teacher#2"].data.params["model"] == "tiny(num_modes=4)"
+    assert runs[mixed].data.params["model"] == "2xtiny:8+1xtiny:4"
 
 
 def test_worker_death_restores_from_last_checkpoint(tmp_path):

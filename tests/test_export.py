@@ -112,6 +112,7 @@ def test_the_min_ade_of_an_export_is_scored_as_evaluate_scores(tmp_path, num_mod
     checkpoints.save(str(tmp_path / "ckpt"), m, {})
     spec = EvalSpec(
         teachers=[str(tmp_path / "ckpt")],
+        weights=[],
         models={"m": str(tmp_path / "ckpt")},
         readings=[],
         num_modes=cfg.eval.num_modes,

@@ -11,6 +11,10 @@ from models.ensemble import Ensemble
 from models.flops import forward_flops, relative_flops
 from models.presets import PRESETS, get_preset
 from models.wayformer import Wayformer
+from orchestration import checkpoints
+from orchestration.config import Reduction
+from orchestration.evaluate import EvalSpec, model_flops
+from orchestration.study import Reading
 from scenes.random_examples import random_batch
 
 SIZE = SIZES["full"]
@@ -65,3 +69,21 @@ def test_presets_are_ordered_by_cost() -> None:
     }
     assert flops["tiny"] < flops["student"] < flops["cpu_teacher"] < flops["paper_teacher"]
     assert flops["paper_student"] < flops["paper_teacher"]
+
+
+def test_a_heterogeneous_ensemble_costs_the_sum_of_its_members(tmp_path) -> None:
+    """rel-FLOPs against the first teacher; an ensemble reading sums its members'."""
+    batch = random_batch(SIZES["full"], 2)
+    paths, flops = [], []
+    for name in ("tiny", "cpu_teacher"):
+        model = Wayformer(get_preset(name), SIZES["full"], stats(SIZES["full"]))
+        checkpoints.save(str(tmp_path / name), model, {})
+        paths.append(str(tmp_path / name))
+        flops.append(forward_flops(model, batch))
+    both = Reading("ensemble-K=2-1xtiny+1xcpu_teacher#0", (0, 1), 1.0, Reduction())
+    spec = EvalSpec(paths, [], {"student#0": paths[0]}, [both], 6, Reduction(), 0, None)
+    got = model_flops(spec, batch)
+    ratio = flops[1] / flops[0]
+    assert ratio > 2 and got["teacher#0"] == 1.0 and got["student#0"] == 1.0
+    assert got["teacher#1"] == pytest.approx(ratio)
+    assert got[both.name] == pytest.approx(1.0 + ratio)

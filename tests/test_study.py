@@ -106,3 +106,28 @@ def test_qualitative_pick_spreads_over_scenarios():
     batch = {"fut_valid": valid, "scenario_id": np.array(list("aabbccddee"), dtype=object)}
     assert pick(batch, 3) == [0, 4, 8]
     assert pick(batch, 10) == [0, 2, 4, 6, 8]
+
+
+def test_heterogeneous_subsets_are_grouped_by_composition():
+    cfg = load(["K=3", "teachers=[cpu_teacher*2,student:16]", "scaling.subsets=3"])
+    plan = readings(cfg)
+    groups = {group_of(r.name): [] for r in plan}
+    for r in plan:
+        groups[group_of(r.name)].append(r.members)
+    labels = cfg.teacher_labels()
+    for group, members in groups.items():
+        if group.startswith("ensemble-K="):
+            # every replica of a group holds the same presets, the ones its name counts
+            (mix,) = {tuple(sorted(labels[i] for i in m)) for m in members}
+            for label in set(mix):
+                assert f"{mix.count(label)}x{label}" in group
+    assert {"ensemble-K=1-1xcpu_teacher", "ensemble-K=1-1xstudent:16"} <= set(groups)
+    assert groups["ensemble-K=3-2xcpu_teacher+1xstudent:16"] == [(0, 1, 2)]
+    # replicas count from 0 in each group
+    assert {r.name for r in plan if r.name.startswith("ensemble-K=1-1xcpu")} == {
+        "ensemble-K=1-1xcpu_teacher#0",
+        "ensemble-K=1-1xcpu_teacher#1",
+    }
+    # the same teachers as copies of one preset keep the plain names
+    same = load(["K=3", "teachers=[cpu_teacher*3]", "scaling.subsets=3"])
+    assert {group_of(r.name) for r in readings(same)} >= {"ensemble-K=1", "ensemble-K=3"}
