@@ -34,6 +34,7 @@ RARE = (
     TrajectoryType.LEFT_U_TURN,
     TrajectoryType.RIGHT_U_TURN,
 )
+_announced: set[tuple[str, ...]] = set()  # the sets of shards whose counts were printed
 
 
 def class_name(kind: int) -> str:
@@ -105,9 +106,6 @@ def describe(counts: dict[str, tuple[int, int]], chosen: Sequence[int] = RARE) -
     """`left_turn 412->433, right_turn 380->399, ...` for the chosen classes."""
     names = [class_name(k) for k in chosen]
     return ", ".join(f"{n} {counts[n][0]}->{counts[n][1]}" for n in names if n in counts)
-
-
-_announced: set[tuple[str, ...]] = set()
 
 
 @cache
