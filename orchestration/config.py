@@ -71,7 +71,7 @@ class DataConfig:
     allow_missing_future: bool = False  # keep scenarios without future steps (test split)
     map_spacing: float = 1.0  # av2, womd: metres between resampled map polyline points
     # training, not preparing: the share of turn and U-turn examples read twice per epoch (the
-    # paper's 5% for WOMD; scenes/oversample.py)
+    # paper's 5% for WOMD; orchestration/oversampling.py)
     oversample: float = 0.05
 
     def sizes(self) -> SceneSizes:
@@ -277,14 +277,14 @@ class Config:
         """The K teachers' architectures: `teachers` expanded, or `model` K times."""
         if not self.teachers:
             return [self.model] * self.K
-        return [model for text in self.teachers for model in parse_teacher(text)]
+        return [model for text in self.teachers for _, model in parse_teacher(text)]
 
     def teacher_labels(self) -> list[str]:
         """Each teacher's entry of `teachers` without its count (`student:16`); all "" when
         the teachers are K copies of `model`."""
         if not self.teachers:
             return [""] * self.K
-        return [label for text in self.teachers for label in [text.split("*")[0]] * _count(text)]
+        return [label for text in self.teachers for label, _ in parse_teacher(text)]
 
     def eval_sizes(self) -> list[int]:
         """Ensemble sizes to score: `scaling.sizes`, or 1, 2, 4, ... up to and including K."""
@@ -314,24 +314,20 @@ def parse_mapping(text: str) -> tuple[int, int, bool]:
     return int(parts[0]), int(parts[1]), len(parts) == 3
 
 
-def _count(text: str) -> int:
-    _, _, count = text.partition("*")
+def parse_teacher(text: str) -> list[tuple[str, WayformerConfig]]:
+    """`"preset"`, `"preset:modes"`, `"preset*count"` or `"preset:modes*count"` -> that many
+    (label, architecture) pairs: the entry without its count, the preset with `modes` modes.
+
+    Raises:
+        ConfigError: naming `teachers`.
+    """
+    label, _, count = text.partition("*")
     _check(
         not count or (count.isdigit() and int(count) >= 1),
         "teachers",
         f"the count after '*' must be an integer >= 1, got {text!r}",
     )
-    return int(count) if count else 1
-
-
-def parse_teacher(text: str) -> list[WayformerConfig]:
-    """`"preset"`, `"preset:modes"`, `"preset*count"` or `"preset:modes*count"` -> that many
-    copies of the preset's architecture (with `modes` modes).
-
-    Raises:
-        ConfigError: naming `teachers`.
-    """
-    name, _, modes = text.split("*")[0].partition(":")
+    name, _, modes = label.partition(":")
     _check(
         name in PRESETS,
         "teachers",
@@ -343,7 +339,7 @@ def parse_teacher(text: str) -> list[WayformerConfig]:
         f"the modes after ':' must be an integer >= 1, got {text!r}",
     )
     model = replace(PRESETS[name], num_modes=int(modes)) if modes else PRESETS[name]
-    return [model] * _count(text)
+    return [(label, model)] * (int(count) if count else 1)
 
 
 @dataclass
@@ -548,7 +544,7 @@ def _check_pipeline(cfg: Config) -> None:
         "ensemble.weights",
         f"must be non-negative and not all 0, got {e.weights}",
     )
-    n_all = sum(m.num_modes for m in cfg.teacher_models())
+    n_all = sum(m.num_modes for m in models)
     _check(
         1 <= e.num_modes <= n_all,
         "ensemble.num_modes",

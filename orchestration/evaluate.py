@@ -48,8 +48,8 @@ _EVAL_KEYS = (
 # Per-class means of these metrics over the rarer trajectories (those `data.oversample` targets):
 # `<metric>-left_turn`, `-right_turn`, `-u_turn` (left and right U-turns together), each only
 # where the split has such rows.
-_PER_CLASS = ("minADE", "MR-2m")
-_CLASSES = {
+PER_CLASS = ("minADE", "MR-2m")
+CLASSES = {
     "left_turn": (TrajectoryType.LEFT_TURN,),
     "right_turn": (TrajectoryType.RIGHT_TURN,),
     "u_turn": (TrajectoryType.LEFT_U_TURN, TrajectoryType.RIGHT_U_TURN),
@@ -178,12 +178,18 @@ def model_flops(spec: EvalSpec, batch: dict[str, torch.Tensor]) -> dict[str, flo
     names = list(spec.models)
     models = load_models([*spec.teachers, *spec.models.values()])
     inputs = {k: batch[k] for k in INPUT_KEYS}
-    flops = [forward_flops(m, inputs) for m in models]
     k = len(spec.teachers)
-    teachers = [f / flops[0] for f in flops[:k]]
+    per_architecture: dict[str, float] = {}  # teachers of one preset are counted once
+    for m in models[:k]:
+        if repr(m.config) not in per_architecture:
+            per_architecture[repr(m.config)] = forward_flops(m, inputs)
+    flops = [per_architecture[repr(m.config)] for m in models[:k]]
+    teachers = [f / flops[0] for f in flops]
     out = {f"teacher#{i}": f for i, f in enumerate(teachers)}
     out.update({r.name: sum(teachers[i] for i in r.members) for r in spec.readings})
-    out.update({n: f / flops[0] for n, f in zip(names, flops[k:], strict=True)})
+    out.update(
+        {n: forward_flops(m, inputs) / flops[0] for n, m in zip(names, models[k:], strict=True)}
+    )
     return out
 
 
@@ -243,8 +249,8 @@ def evaluate(
         name, kind = column.split("|")
         values = np.concatenate(parts)
         results[name][kind] = float(np.nanmean(values))
-        if kind in _PER_CLASS:  # a class the split lacks has no value
-            for label, members in _CLASSES.items():
+        if kind in PER_CLASS:  # a class the split lacks has no value
+            for label, members in CLASSES.items():
                 rows = values[np.isin(kind_of_row, members) & ~np.isnan(values)]
                 if len(rows):
                     results[name][f"{kind}-{label}"] = float(rows.mean())

@@ -21,6 +21,7 @@ matplotlib.use("Agg")  # files only: no display on servers or in CI
 import matplotlib.pyplot as plt
 import numpy as np
 
+from orchestration.evaluate import CLASSES, PER_CLASS
 from orchestration.physics import GROUPS as PHYSICS
 from orchestration.study import group_of
 
@@ -42,12 +43,12 @@ ORANGE, GREEN, GREY = "#F26035", "#009B55", "#777777"
 Results = dict[str, dict[str, float]]
 Summary = dict[str, dict[str, tuple[float, float, int]]]
 
-# The per-class columns (orchestration.evaluate: the rarer trajectories that data.oversample
-# targets), in a table of their own over the Scaling groups.
+# The per-class columns (the rarer trajectories that data.oversample targets), in a table of
+# their own over the Scaling groups.
 CLASS_COLUMNS = tuple(
     (f"{metric} {label.replace('_', ' ')}", f"{metric}-{label}", True)
-    for label in ("left_turn", "right_turn", "u_turn")
-    for metric in ("minADE", "MR-2m")
+    for label in CLASSES
+    for metric in PER_CLASS
 )
 
 # The tables of a study: (title, which groups). The first is the paper's table.

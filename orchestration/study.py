@@ -145,9 +145,7 @@ def composition(cfg: Config, members: tuple[int, ...]) -> str:
     """Which presets a subset of heterogeneous teachers holds, in `teachers` order:
     `2xcpu_teacher+1xstudent:16`; "" for teachers that are K copies of `model`."""
     labels = cfg.teacher_labels()
-    counts: dict[str, int] = {}
-    for label in labels:  # every label, in order; then those of the subset counted
-        counts.setdefault(label, 0)
+    counts = dict.fromkeys(labels, 0)  # every label, in `teachers` order
     for i in members:
         counts[labels[i]] += 1
     if not cfg.teachers or len(counts) == 1:
