@@ -2,6 +2,8 @@
 
 Each member's mixing weights are tempered with tau, then the members' modes are concatenated with
 weights w_k * pi_k (`TrajectoryMixture.combine`), so members may differ in N and in architecture.
+A member with E predictor heads (`Wayformer.heads`) counts as E members of weight w_k / E each:
+every head is tempered on its own, as a separately trained teacher would be (`mix`).
 
 Members of one architecture can run as one stacked forward: their parameters are stacked along a
 new leading dim and `torch.func.vmap` maps `functional_call` over it, so the K forwards become one
@@ -97,8 +99,33 @@ class Ensemble(nn.Module):
 
     def forward(self, batch: Mapping[str, torch.Tensor]) -> TrajectoryMixture:
         """The ensemble mixture `[B]` with sum_k N_k modes, member-major (member 0's first)."""
-        members = [m.with_temperature(self.tau) for m in self.member_outputs(batch)]
-        return TrajectoryMixture.combine(members, self.weights)
+        return mix(self.members, self.member_outputs(batch), self.tau, self.weights)
+
+
+def mix(
+    members: Sequence[nn.Module],
+    outputs: Sequence[TrajectoryMixture],
+    tau: float,
+    weights: Sequence[float] | None = None,
+) -> TrajectoryMixture:
+    """Members' outputs -> the ensemble mixture (paper eqs. 3-4), heads as members.
+
+    Args:
+        members: The K models (a model with a `heads` method splits its output into heads).
+        outputs: Their predictions `[B]`, in member order.
+        tau: Temperature applied to every head's own mixing weights.
+        weights: w_k `[K]` per member (a member's E heads get w_k / E each); uniform if None.
+    """
+    parts: list[TrajectoryMixture] = []
+    per_part: list[float] = []
+    for k, (member, out) in enumerate(zip(members, outputs, strict=True)):
+        heads = member.heads(out) if hasattr(member, "heads") else [out]
+        parts += [h.with_temperature(tau) for h in heads]
+        w = 1.0 if weights is None else weights[k]
+        per_part += [w / len(heads)] * len(heads)
+    # uniform stays None, so single-head ensembles combine exactly as before heads existed
+    uniform = weights is None and len(parts) == len(members)
+    return TrajectoryMixture.combine(parts, None if uniform else per_part)
 
 
 def _stacked_forward(

@@ -166,6 +166,27 @@ class TrajectoryMixture:
             torch.cat([m.log_std for m in mixtures], dim=-3),
         )
 
+    def split(self, sizes: Sequence[int]) -> list[TrajectoryMixture]:
+        """The inverse of `combine`: consecutive chunks of `sizes` modes, each renormalised.
+
+        A multi-head model's output (its heads' modes, head-major) splits back into the heads'
+        own mixtures: a chunk's weights are pi_n / sum of its chunk, whatever w_k it was given.
+        """
+        if sum(sizes) != self.num_modes or any(n < 1 for n in sizes):
+            raise ValueError(f"sizes: need counts >= 1 summing to {self.num_modes}, got {sizes}")
+        out, start = [], 0
+        for n in sizes:
+            part = slice(start, start + n)
+            out.append(
+                TrajectoryMixture(
+                    torch.log_softmax(self.logits[..., part], dim=-1),
+                    self.mean[..., part, :, :],
+                    self.log_std[..., part, :, :],
+                )
+            )
+            start += n
+        return out
+
     def top(self, k: int) -> TrajectoryMixture:
         """The k most probable modes, most probable first, weights renormalised to sum to 1."""
         if not 1 <= k <= self.num_modes:

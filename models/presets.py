@@ -16,6 +16,7 @@ _POSITIVE_INTS = (
     "num_latents",
     "num_modes",
     "ff_mult",
+    "ensemble_heads",
 )
 
 
@@ -40,6 +41,11 @@ class WayformerConfig:
         dropout: Dropout in attention and feed-forward layers.
         log_std_bound: Predicted log-stds are squashed smoothly into [-bound, bound] so NLLs
             stay finite.
+        ensemble_heads: E, decoders over the one shared encoder (the paper's bootstrap ensemble
+            of predictor heads); each has its own N mode queries, so the model outputs E * N
+            modes, head-major, each head weighted 1/E. Training gives each head its own
+            bootstrap weights (`losses.groundtruth.bootstrap_loss`); the ensemble stage treats
+            each head as a member. 1: the plain Wayformer.
     """
 
     d_model: int = 64
@@ -51,6 +57,7 @@ class WayformerConfig:
     ff_mult: int = 4
     dropout: float = 0.0
     log_std_bound: float = 5.0
+    ensemble_heads: int = 1
 
     def __post_init__(self) -> None:
         for name in _POSITIVE_INTS:
@@ -62,6 +69,11 @@ class WayformerConfig:
             raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")
         if not self.log_std_bound > 0:
             raise ValueError(f"log_std_bound: must be > 0, got {self.log_std_bound}")
+
+    @property
+    def output_modes(self) -> int:
+        """Modes of the model's output: N per head times E heads."""
+        return self.num_modes * self.ensemble_heads
 
 
 PRESETS: dict[str, WayformerConfig] = {

@@ -27,6 +27,11 @@ absolute-output model needed several times the steps). Everything stays inside t
 stats are buffers), so the output is in metres in the agent frame, as every ensemble,
 aggregation and loss expects.
 
+With `ensemble_heads` E > 1 the model is the paper's bootstrap ensemble of predictor heads: E
+decoders (mode queries, decoder layers, GMM heads), each initialised at random, read the one
+shared encoder's latents; the output holds the E heads' N modes each, head-major, weighted 1/E
+(`heads` splits it back). The encoder runs once, so a head costs only its decoder.
+
 A modality whose size is 0 in `SceneSizes` (ETH/UCY has no map and no lights; A may be 0) gets no
 module at all, so every parameter gets a gradient and DDP's unused-parameter check stays quiet.
 
@@ -130,6 +135,51 @@ class _Block(nn.Module):
         return x + self.drop(self.ff(self.ff_norm(x)))
 
 
+class _Decoder(nn.Module):
+    """One predictor head: N mode queries attend to the latents, then the GMM outputs."""
+
+    def __init__(self, cfg: WayformerConfig, future: int) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.num_modes, self.future, self.bound = cfg.num_modes, future, cfg.log_std_bound
+        self.mode_queries = _embedding(cfg.num_modes, d)
+        self.decoder = nn.ModuleList(
+            _Block(cfg, self_attn=True, cross_attn=True) for _ in range(cfg.num_decoder_layers)
+        )
+        self.out_norm = nn.LayerNorm(d)
+        self.logit_head = nn.Linear(d, 1)
+        self.traj_head = _mlp(d, d, future * 4)
+
+    def forward(
+        self, latents: torch.Tensor, prior: torch.Tensor, scale: torch.Tensor
+    ) -> TrajectoryMixture:
+        """`latents [B, Q, D]`, the kinematic prior `[B, N, T, 2]` and residual scale `[T, 1]`
+        -> this head's mixture `[B]` of N modes."""
+        b = latents.shape[0]
+        modes = self.mode_queries.expand(b, -1, -1)
+        for block in self.decoder:
+            modes = block(modes, latents)
+        modes = self.out_norm(modes)
+        out = self.traj_head(modes).view(b, self.num_modes, self.future, 2, 2)
+        return TrajectoryMixture(
+            logits=self.logit_head(modes).squeeze(-1),
+            mean=prior + scale * out[..., 0],
+            log_std=self.bound * torch.tanh(out[..., 1] / self.bound) + scale.log(),
+        )
+
+
+_DECODER_NAMES = ("mode_queries", "decoder.", "out_norm.", "logit_head.", "traj_head.")
+
+
+def _single_decoder_names(module: nn.Module, state: dict, prefix: str, *args: object) -> None:
+    """Checkpoints written before models had E heads name the one decoder's parameters at the
+    top level (`mode_queries`, `decoder.0...`); they are head 0's (`decoders.0.mode_queries`)."""
+    for name in list(state):
+        rest = name[len(prefix) :]
+        if name.startswith(prefix) and rest.startswith(_DECODER_NAMES):
+            state[f"{prefix}decoders.0.{rest}"] = state.pop(name)
+
+
 def _motion_features(
     xy: torch.Tensor, vel: torch.Tensor, heading: torch.Tensor, size: torch.Tensor
 ) -> torch.Tensor:
@@ -183,14 +233,11 @@ class Wayformer(nn.Module):
             _Block(config, self_attn=i > 0, cross_attn=i == 0)
             for i in range(config.num_encoder_layers)
         )
-        self.mode_queries = _embedding(config.num_modes, d)
-        self.decoder = nn.ModuleList(
-            _Block(config, self_attn=True, cross_attn=True)
-            for _ in range(config.num_decoder_layers)
+        # E decoders, each initialised at random (so the heads start apart, as the paper's).
+        self.decoders = nn.ModuleList(
+            _Decoder(config, sizes.future) for _ in range(config.ensemble_heads)
         )
-        self.out_norm = nn.LayerNorm(d)
-        self.logit_head = nn.Linear(d, 1)
-        self.traj_head = _mlp(d, d, sizes.future * 4)
+        self.register_load_state_dict_pre_hook(_single_decoder_names)
 
     def extra_repr(self) -> str:
         # Shown in repr(model), which the ensemble compares to decide what it may stack.
@@ -204,7 +251,9 @@ class Wayformer(nn.Module):
                 are read.
 
         Returns:
-            A mixture with logits `[B, N]` and mean / log_std `[B, N, T, 2]`.
+            A mixture with logits `[B, E * N]` and mean / log_std `[B, E * N, T, 2]`: with
+            E = `config.ensemble_heads` > 1, the heads' modes head-major, each head weighted
+            1/E (`TrajectoryMixture.split` gives the heads back, see `heads`).
         """
         self._check(batch)
         tokens, mask = self._tokens(batch)
@@ -212,20 +261,18 @@ class Wayformer(nn.Module):
         latents = self.encoder[0](self.latents.expand(b, -1, -1), tokens, mask)
         for block in self.encoder[1:]:
             latents = block(latents)
-        modes = self.mode_queries.expand(b, -1, -1)
-        for block in self.decoder:
-            modes = block(modes, latents)
-        modes = self.out_norm(modes)
-        out = self.traj_head(modes).view(b, self.config.num_modes, self.sizes.future, 2, 2)
-        bound = self.config.log_std_bound
-        scale = self.residual_scale[:, None]  # [T, 1]
         now = batch["hist_xy"][:, -1], batch["hist_vel"][:, -1]
         prior = fan_means(*now, self.fan_speed, self.fan_turn, self.stats.dt, self.sizes.future)
-        return TrajectoryMixture(
-            logits=self.logit_head(modes).squeeze(-1),
-            mean=prior + scale * out[..., 0],
-            log_std=bound * torch.tanh(out[..., 1] / bound) + scale.log(),
-        )
+        scale = self.residual_scale[:, None]  # [T, 1]
+        heads = [head(latents, prior, scale) for head in self.decoders]
+        return heads[0] if len(heads) == 1 else TrajectoryMixture.combine(heads)
+
+    def heads(self, output: TrajectoryMixture) -> list[TrajectoryMixture]:
+        """The E heads' own mixtures `[B]` of N modes from this model's `output` (a
+        single-head model's output is its one head, as it is)."""
+        if self.config.ensemble_heads == 1:
+            return [output]
+        return output.split([self.config.num_modes] * self.config.ensemble_heads)
 
     def _check(self, batch: Mapping[str, torch.Tensor]) -> None:
         cols = columns(self.sizes)

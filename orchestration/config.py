@@ -254,8 +254,8 @@ class Config:
     K: int = 2  # number of teachers (2 keeps the default run within 10 minutes on 2 CPUs)
     seed: int = 0  # base seed; teacher i uses seeds[i], or seed + i when seeds is empty
     seeds: list[int] = field(default_factory=list)  # explicit teacher seeds (K <= len)
-    # a heterogeneous ensemble: `preset[:modes][*count]` per entry, counts summing to K (e.g.
-    # K=3 teachers=[cpu_teacher*2,student:16]); empty: K copies of `model`
+    # a heterogeneous ensemble: `preset[:modes][xheads][*count]` per entry, counts summing to K
+    # (e.g. K=3 teachers=[cpu_teacher*2,student:16]); empty: K copies of `model`
     teachers: list[str] = field(default_factory=list)
     output: str = "runs"  # everything the job writes goes under here (local path or URI)
     data: DataConfig = MISSING
@@ -315,8 +315,10 @@ def parse_mapping(text: str) -> tuple[int, int, bool]:
 
 
 def parse_teacher(text: str) -> list[tuple[str, WayformerConfig]]:
-    """`"preset"`, `"preset:modes"`, `"preset*count"` or `"preset:modes*count"` -> that many
-    (label, architecture) pairs: the entry without its count, the preset with `modes` modes.
+    """`"preset[:modes][xheads][*count]"` (`student`, `student:16`, `cpu_teacher:x4*2`,
+    `tiny:8x2`) -> `count` (label, architecture) pairs: the label is the entry without its
+    count; the architecture is the preset with `modes` modes per head and `heads` predictor
+    heads (`WayformerConfig.ensemble_heads`).
 
     Raises:
         ConfigError: naming `teachers`.
@@ -327,18 +329,22 @@ def parse_teacher(text: str) -> list[tuple[str, WayformerConfig]]:
         "teachers",
         f"the count after '*' must be an integer >= 1, got {text!r}",
     )
-    name, _, modes = label.partition(":")
+    name, _, sizes = label.partition(":")
     _check(
         name in PRESETS,
         "teachers",
         f"unknown preset {name!r} in {text!r}; presets: {', '.join(PRESETS)}",
     )
-    _check(
-        not modes or (modes.isdigit() and int(modes) >= 1),
-        "teachers",
-        f"the modes after ':' must be an integer >= 1, got {text!r}",
-    )
-    model = replace(PRESETS[name], num_modes=int(modes)) if modes else PRESETS[name]
+    modes, _, heads = sizes.partition("x")
+    for what, value in (("modes after ':'", modes), ("heads after 'x'", heads)):
+        _check(
+            not value or (value.isdigit() and int(value) >= 1),
+            "teachers",
+            f"the {what} must be an integer >= 1, got {text!r}",
+        )
+    model = PRESETS[name]
+    model = replace(model, num_modes=int(modes)) if modes else model
+    model = replace(model, ensemble_heads=int(heads)) if heads else model
     return [(label, model)] * (int(count) if count else 1)
 
 
@@ -544,7 +550,7 @@ def _check_pipeline(cfg: Config) -> None:
         "ensemble.weights",
         f"must be non-negative and not all 0, got {e.weights}",
     )
-    n_all = sum(m.num_modes for m in models)
+    n_all = sum(m.output_modes for m in models)
     _check(
         1 <= e.num_modes <= n_all,
         "ensemble.num_modes",
@@ -586,6 +592,12 @@ def _check_pipeline(cfg: Config) -> None:
     _check(s.w_var >= 0, "distill.w_var", f"must be >= 0, got {s.w_var}")
     _check(s.num_samples >= 1, "distill.num_samples", f"must be >= 1, got {s.num_samples}")
     _check(ev.tau > 0, "eval.tau", f"must be > 0, got {ev.tau}")
+    _check(
+        cfg.student.ensemble_heads == 1,
+        "student.ensemble_heads",
+        f"must be 1 (multi-head models are teachers; the student and baseline are distilled "
+        f"or trained as one head), got {cfg.student.ensemble_heads}",
+    )
     smallest = min(cfg.model.num_modes, cfg.student.num_modes)
     _check(
         1 <= ev.num_modes <= smallest,
@@ -602,7 +614,7 @@ def _check_pipeline(cfg: Config) -> None:
 
 def _check_study(cfg: Config) -> None:
     """The scaling study's sizes and the ablations' values."""
-    sc, n_all = cfg.scaling, sum(m.num_modes for m in cfg.teacher_models())
+    sc, n_all = cfg.scaling, sum(m.output_modes for m in cfg.teacher_models())
     for key, sizes in (("scaling.sizes", sc.sizes), ("distill.from_sizes", cfg.distill.from_sizes)):
         _check(
             all(1 <= k <= cfg.K for k in sizes),

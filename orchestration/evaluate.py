@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
 
@@ -23,10 +23,10 @@ from metrics import OverlapInputs, TrajectoryType, WomdAccumulator, WomdConfig
 from metrics.displacement import av2_miss, brier_min_fde, min_ade, min_fde
 from metrics.geometry import future_speed
 from metrics.trajectory_type import classify_agent_frame
-from models.ensemble import Ensemble
+from models.ensemble import Ensemble, mix
 from models.flops import forward_flops
 from models.mixture import TrajectoryMixture
-from models.wayformer import INPUT_KEYS
+from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration.config import Config, ConfigError, Reduction
 from orchestration.ensemble import load_models, reduce_modes
 from orchestration.fanout import map_split
@@ -96,12 +96,10 @@ class EvalActor:
         single.update({name: model(inputs) for name, model in self.models.items()})
         for name, full in single.items():
             yield name, full, partial(reduce_modes, full, how=s.reduction)
-        tempered: dict[float, list[TrajectoryMixture]] = {}
+        teachers = self.teachers.members
         for r in s.readings:
-            if r.tau not in tempered:
-                tempered[r.tau] = [m.with_temperature(r.tau) for m in members]
             w = [s.weights[i] for i in r.members] if s.weights else None
-            full = TrajectoryMixture.combine([tempered[r.tau][i] for i in r.members], w)
+            full = mix([teachers[i] for i in r.members], [members[i] for i in r.members], r.tau, w)
             reduce = partial(reduce_modes, full, how=r.reduction)
             yield r.name, full, None if r.reduction.method == "all" else reduce
 
@@ -174,7 +172,9 @@ def check_split(manifest: dict[str, Any], split: str) -> None:
 
 
 def model_flops(spec: EvalSpec, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-    """rel-FLOPs per model against the first teacher; an ensemble's are its members' sum."""
+    """rel-FLOPs per model against one single-head model of the first teacher's architecture
+    (so a 4-head teacher, whose heads share one encoder, reads what its extra heads cost);
+    an ensemble's are its members' sum."""
     names = list(spec.models)
     models = load_models([*spec.teachers, *spec.models.values()])
     inputs = {k: batch[k] for k in INPUT_KEYS}
@@ -184,11 +184,14 @@ def model_flops(spec: EvalSpec, batch: dict[str, torch.Tensor]) -> dict[str, flo
         if repr(m.config) not in per_architecture:
             per_architecture[repr(m.config)] = forward_flops(m, inputs)
     flops = [per_architecture[repr(m.config)] for m in models[:k]]
-    teachers = [f / flops[0] for f in flops]
+    first = models[0]
+    single = Wayformer(replace(first.config, ensemble_heads=1), first.sizes, first.stats)
+    reference = forward_flops(single, inputs)
+    teachers = [f / reference for f in flops]
     out = {f"teacher#{i}": f for i, f in enumerate(teachers)}
     out.update({r.name: sum(teachers[i] for i in r.members) for r in spec.readings})
     out.update(
-        {n: forward_flops(m, inputs) / flops[0] for n, m in zip(names, models[k:], strict=True)}
+        {n: forward_flops(m, inputs) / reference for n, m in zip(names, models[k:], strict=True)}
     )
     return out
 

@@ -158,7 +158,7 @@ def _group_params(cfg: Config, group: list[Reading], rel_flops: float) -> dict[s
     r = group[0]
     how = r.reduction
     models = cfg.teacher_models()
-    every = sum(models[i].num_modes for i in r.members)
+    every = sum(models[i].output_modes for i in r.members)
     scored = every if how.method == "all" else cfg.eval.num_modes
     return {
         "K": len(r.members),

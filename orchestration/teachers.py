@@ -39,11 +39,15 @@ def train_key(
     train = {k: v for k, v in asdict(cfg.train).items() if k not in _NOT_LEARNING}
     # only when on, so the keys of runs without oversampling stay what they were
     oversample = {"oversample": cfg.data.oversample} if cfg.data.oversample else {}
+    # likewise the heads: a single-head model keeps the key it had before models had heads
+    architecture = asdict(model)
+    if model.ensemble_heads == 1:
+        del architecture["ensemble_heads"]
     return fingerprint(
         {
             "role": role,
             "data": data_key,
-            "model": asdict(model),
+            "model": architecture,
             "train": train,
             "seed": seed,
             **oversample,

@@ -110,6 +110,7 @@ def _params(launch: Launch) -> dict[str, Any]:
         "role": launch.stage,
         "model": model_preset(job.model),
         "num_modes": job.model.num_modes,
+        "ensemble_heads": job.model.ensemble_heads,
         "seed": job.seed,
         "epochs": job.epochs,
         "batch_size": job.batch_size,

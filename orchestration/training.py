@@ -3,8 +3,9 @@
 One worker group trains a queue of models one after another (`train_loop`), so Ray's start-up
 and teardown (actors, placement group, imports, the train context) are paid once per queue, not
 once per model. One loop, two losses: `gt` (the Wayformer ground-truth loss: teachers and the
-baseline) and `distill` (the student: L_DistillNLL + w_gt L_gt); both read their shards straight
-from storage, reshuffled each epoch. AdamW with a linear warm-up and then a linear decay to 0 (the
+baseline; a teacher with E heads trains each head on its own bootstrap resample of the batch)
+and `distill` (the student: L_DistillNLL + w_gt L_gt); both read their shards straight from
+storage, reshuffled each epoch. AdamW with a linear warm-up and then a linear decay to 0 (the
 paper decays linearly; the warm-up keeps the first steps of a short CPU run from wrecking the
 initialisation). Each epoch ends with a checkpoint and a report naming the model of the queue it
 belongs to; a restarted worker group resumes the queue at its last checkpoint.
@@ -28,7 +29,7 @@ import torch
 
 from losses.distill import DistillConfig as LossConfig
 from losses.distill import total_loss
-from losses.groundtruth import groundtruth_loss
+from losses.groundtruth import bootstrap_loss, bootstrap_weights, groundtruth_loss
 from metrics.displacement import min_ade, min_fde
 from models.aggregate import aggregate
 from models.mixture import TrajectoryMixture
@@ -110,8 +111,18 @@ def _train_batches(job: TrainJob, epoch: int) -> Iterator[dict[str, torch.Tensor
     )
 
 
-def _loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], job: TrainJob) -> torch.Tensor:
+def _loss(
+    model: torch.nn.Module,
+    batch: dict[str, torch.Tensor],
+    job: TrainJob,
+    bootstrap: torch.Generator,
+) -> torch.Tensor:
     pred = model(batch)
+    heads = job.model.ensemble_heads
+    if job.kind == "gt" and heads > 1:  # each head on its own resample of the batch
+        weights = bootstrap_weights(heads, len(pred.logits), bootstrap).to(pred.logits.device)
+        per_head = getattr(model, "module", model).heads(pred)
+        return bootstrap_loss(per_head, batch["fut_xy"], batch["fut_valid"], weights)
     if job.kind == "gt":
         return groundtruth_loss(pred, batch["fut_xy"], batch["fut_valid"])
     teacher = TrajectoryMixture(*(batch[k] for k in TEACHER_KEYS))
@@ -242,9 +253,13 @@ def _train(job: TrainJob, index: int, resume: _Resume | None) -> None:
             time.sleep(2.0)
             os._exit(1)
         total, steps, t0 = 0.0, 0, time.perf_counter()
+        # the heads' bootstrap counts: one stream per seed, epoch and rank (so a resumed epoch
+        # draws what it drew the first time)
+        bootstrap = torch.Generator().manual_seed((job.seed * 1000 + epoch) * 1000 + rank)
         for batch in _train_batches(job, epoch):
             batch = {k: v.to(device) for k, v in batch.items()}
-            total += step(model, _loss(model, batch, job), opt, schedule, job.grad_clip)
+            loss = _loss(model, batch, job, bootstrap)
+            total += step(model, loss, opt, schedule, job.grad_clip)
             steps += 1
             job.progress.step(epoch, steps, total / steps)
         seconds += time.perf_counter() - t0

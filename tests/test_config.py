@@ -51,6 +51,19 @@ def test_a_heterogeneous_ensemble_is_presets_with_counts_and_mode_counts():
         load(["K=3", "teachers=[cpu_teacher*2,student:16]", "ensemble.weights=[1,1]"])
 
 
+def test_multi_head_teachers_from_the_model_or_an_entry():
+    cfg = load(["K=2", "teachers=[tiny:8x2,cpu_teacher:x4]", "ensemble.num_modes=64"])
+    first, second = cfg.teacher_models()
+    assert (first.num_modes, first.ensemble_heads, first.output_modes) == (8, 2, 16)
+    assert (second.num_modes, second.ensemble_heads) == (PRESETS["cpu_teacher"].num_modes, 4)
+    assert cfg.teacher_labels() == ["tiny:8x2", "cpu_teacher:x4"]
+    assert load(["model.ensemble_heads=4"]).teacher_models()[0].ensemble_heads == 4
+    # M_T may use every head's modes: 2 teachers x 4 heads x 16 modes, and no more
+    load(["model.ensemble_heads=4", "ensemble.num_modes=128"])
+    with pytest.raises(ConfigError, match=r"^ensemble\.num_modes: "):
+        load(["model.ensemble_heads=4", "ensemble.num_modes=129"])
+
+
 @pytest.mark.parametrize("name", list(PRESETS))
 def test_every_model_preset_is_valid(name):
     assert load([f"model={name}", f"student={name}"]).model == PRESETS[name]
@@ -79,6 +92,10 @@ def test_every_model_preset_is_valid(name):
         ("teachers=[nope*2]", "teachers"),
         ("teachers=[tiny:0*2]", "teachers"),
         ("teachers=[tiny*two]", "teachers"),
+        ("teachers=[tiny:8x0*2]", "teachers"),
+        ("teachers=[tiny:xx*2]", "teachers"),
+        ("model.ensemble_heads=0", "model.ensemble_heads"),
+        ("student.ensemble_heads=2", "student.ensemble_heads"),  # heads are for teachers
         ("data=av2", "data.root"),
         ("scaling.sizes=[5]", "scaling.sizes"),  # > K=4
         ("distill.from_sizes=[0]", "distill.from_sizes"),

@@ -220,28 +220,36 @@ def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(tiny_study, mlfl
     assert again["run_id"] == done["run_id"] and count() == runs  # the same parent, no new run
     assert [t.run_id for t in again["teachers"]] == [t.run_id for t in done["teachers"]]
 
-    # a heterogeneous K=3: the two tiny 8-mode teachers again, and a 4-mode one; without the
-    # study: one student, one baseline
-    more = run(load([*tiny_study.base, "K=3", "teachers=[tiny:8*2,tiny:4]"]))
+    # a heterogeneous K=3: the two tiny 8-mode teachers again, and a hybrid one of 2 heads of 4
+    # modes over one encoder; without the study: one student, one baseline
+    more = run(load([*tiny_study.base, "K=3", "teachers=[tiny:8*2,tiny:4x2]"]))
     assert [t.reused for t in more["teachers"]] == [True, True, False]
     assert [t.key for t in more["teachers"][:2]] == [t.key for t in done["teachers"]]
     assert more["baselines"][0].reused  # the baseline does not depend on K
     assert not more["targets"]["student-K=3#0"]["reused"]  # a new teacher set: new targets
     res = more["results"]
-    mixed = "ensemble-K=3-2xtiny:8+1xtiny:4"
+    mixed = "ensemble-K=3-2xtiny:8+1xtiny:4x2"
     assert f"{mixed}#0" in res and "ensemble-K=2-2xtiny:8#0" in res  # one subset per size
-    # 8 + 8 + 4 modes aggregated to 6; the 4-mode teacher costs a little less than the others
-    assert 0.5 < res["teacher#2"]["rel-FLOPs"] < 1.0
+    # 8 + 8 + 2 x 4 modes aggregated to 6; the heads share one encoder, so the hybrid costs
+    # about one 8-mode teacher, not two 4-mode ones (which would be ~1.8)
+    assert 0.9 < res["teacher#2"]["rel-FLOPs"] < 1.5
     assert res[f"{mixed}#0"]["rel-FLOPs"] == pytest.approx(2 + res["teacher#2"]["rel-FLOPs"])
     assert math.isfinite(res["student-K=3#0"]["minADE"])
+    # the hybrid's heads, trained on their own bootstrap resamples, predict apart
+    hybrid = checkpoints.load(more["teachers"][2].checkpoint)
+    (val,) = Path(data_dir(load(tiny_study.base)), "val").glob("shard-*.parquet")
+    batch = {k: v[:16] for k, v in collate(read_shard(str(val), list(INPUT_KEYS))).items()}
+    with torch.no_grad():
+        a, b = hybrid.heads(hybrid(batch))
+    assert a.num_modes == b.num_modes == 4 and (a.mean - b.mean).abs().mean() > 0.01
     assert count("teacher") == teachers + 1  # reused teachers are referenced, not copied
     used = json.loads(client.get_run(more["run_id"]).data.tags["runs"])
     assert used["teacher#0"] == done["teachers"][0].run_id
     runs = children(client, more)
     assert set(runs) >= {"teacher#2", "student-K=3#0", mixed}
     assert "teacher#0" not in runs
-    assert runs["teacher#2"].data.params["model"] == "tiny(num_modes=4)"
-    assert runs[mixed].data.params["model"] == "2xtiny:8+1xtiny:4"
+    assert runs["teacher#2"].data.params["model"] == "tiny(num_modes=4, ensemble_heads=2)"
+    assert runs[mixed].data.params["model"] == "2xtiny:8+1xtiny:4x2"
 
 
 def test_worker_death_restores_from_last_checkpoint(tmp_path):

@@ -172,10 +172,10 @@ def test_get_preset_returns_a_copy() -> None:
 
 
 def _zero_head(model: Wayformer) -> Wayformer:
-    """The trajectory head's last layer zeroed: the model outputs its prior alone."""
-    last = model.traj_head[-1]
-    torch.nn.init.zeros_(last.weight)
-    torch.nn.init.zeros_(last.bias)
+    """The trajectory heads' last layers zeroed: the model outputs its prior alone."""
+    for head in model.decoders:
+        torch.nn.init.zeros_(head.traj_head[-1].weight)
+        torch.nn.init.zeros_(head.traj_head[-1].bias)
     return model
 
 
