@@ -130,6 +130,8 @@ class TrainConfig:
     warmup_steps: int = 100  # linear warm-up, then linear decay to 0
     weight_decay: float = 0.01
     grad_clip: float = 0.25  # 1.0 let one seed in four plateau at 0.82x the fan (README)
+    bootstrap: bool = True  # multi-head teachers: each head on its own Poisson(1) resample of
+    # every batch; false: every head on every example (heads then differ by initialisation)
     val_examples: int = 512  # val examples scored after each epoch (rank 0)
     num_workers: int = 1  # Ray Train workers per model (data parallel)
     cpus_per_worker: float = 1.0

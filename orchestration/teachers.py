@@ -37,6 +37,9 @@ def train_key(
     tiny preset), since they run at the same time under names built from the key.
     """
     train = {k: v for k, v in asdict(cfg.train).items() if k not in _NOT_LEARNING}
+    # bootstrap changes only multi-head models, and only when off: other keys stay as they were
+    if model.ensemble_heads == 1 or train["bootstrap"]:
+        del train["bootstrap"]
     # only when on, so the keys of runs without oversampling stay what they were
     oversample = {"oversample": cfg.data.oversample} if cfg.data.oversample else {}
     # likewise the heads: a single-head model keeps the key it had before models had heads
@@ -82,6 +85,7 @@ def gt_job(cfg: Config, manifest: dict[str, Any], model: WayformerConfig, seed: 
         warmup_steps=t.warmup_steps,
         weight_decay=t.weight_decay,
         grad_clip=t.grad_clip,
+        bootstrap=t.bootstrap,
         torch_threads=t.torch_threads,
         train_rows=manifest["splits"]["train"]["examples"],
         val_paths=[s["path"] for s in manifest["splits"]["val"]["shards"]],

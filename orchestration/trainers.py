@@ -111,6 +111,7 @@ def _params(launch: Launch) -> dict[str, Any]:
         "model": model_preset(job.model),
         "num_modes": job.model.num_modes,
         "ensemble_heads": job.model.ensemble_heads,
+        **({"bootstrap": job.bootstrap} if job.model.ensemble_heads > 1 else {}),
         "seed": job.seed,
         "epochs": job.epochs,
         "batch_size": job.batch_size,

@@ -61,6 +61,8 @@ class TrainJob:
         train_paths: Example shards (gt) or distillation shards (distill).
         train_rows: Rows read per epoch, duplicates included (for the schedule's length).
         repeat: Rows of `train_paths` read twice per epoch (rare-trajectory oversampling).
+        bootstrap: A multi-head model's heads each see their own resample of every batch
+            (else every head sees every example once).
         val_paths: Example shards scored after each epoch.
         val_examples: How many val examples to score.
         eval_modes: Modes the val minADE/minFDE read (aggregated down to).
@@ -89,6 +91,7 @@ class TrainJob:
     eval_modes: int
     train_paths: list[str] = field(default_factory=list)
     repeat: dict[str, np.ndarray] = field(default_factory=dict)
+    bootstrap: bool = True
     loss: LossConfig | None = None
     run: RunRef | None = None
     progress: Progress = field(default_factory=Progress)
@@ -115,12 +118,16 @@ def _loss(
     model: torch.nn.Module,
     batch: dict[str, torch.Tensor],
     job: TrainJob,
-    bootstrap: torch.Generator,
+    resample: torch.Generator,
 ) -> torch.Tensor:
     pred = model(batch)
     heads = job.model.ensemble_heads
     if job.kind == "gt" and heads > 1:  # each head on its own resample of the batch
-        weights = bootstrap_weights(heads, len(pred.logits), bootstrap).to(pred.logits.device)
+        size = len(pred.logits)
+        if job.bootstrap:
+            weights = bootstrap_weights(heads, size, resample).to(pred.logits.device)
+        else:
+            weights = pred.logits.new_ones(heads, size)
         per_head = getattr(model, "module", model).heads(pred)
         return bootstrap_loss(per_head, batch["fut_xy"], batch["fut_valid"], weights)
     if job.kind == "gt":
@@ -255,10 +262,10 @@ def _train(job: TrainJob, index: int, resume: _Resume | None) -> None:
         total, steps, t0 = 0.0, 0, time.perf_counter()
         # the heads' bootstrap counts: one stream per seed, epoch and rank (so a resumed epoch
         # draws what it drew the first time)
-        bootstrap = torch.Generator().manual_seed((job.seed * 1000 + epoch) * 1000 + rank)
+        resample = torch.Generator().manual_seed((job.seed * 1000 + epoch) * 1000 + rank)
         for batch in _train_batches(job, epoch):
             batch = {k: v.to(device) for k, v in batch.items()}
-            loss = _loss(model, batch, job, bootstrap)
+            loss = _loss(model, batch, job, resample)
             total += step(model, loss, opt, schedule, job.grad_clip)
             steps += 1
             job.progress.step(epoch, steps, total / steps)

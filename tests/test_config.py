@@ -8,6 +8,7 @@ import pytest
 
 from models.presets import PRESETS
 from orchestration.config import DATA_PRESETS, ConfigError, data_fingerprint, load
+from orchestration.teachers import train_key
 
 
 def test_defaults_and_presets_compose():
@@ -62,6 +63,18 @@ def test_multi_head_teachers_from_the_model_or_an_entry():
     load(["model.ensemble_heads=4", "ensemble.num_modes=128"])
     with pytest.raises(ConfigError, match=r"^ensemble\.num_modes: "):
         load(["model.ensemble_heads=4", "ensemble.num_modes=129"])
+
+
+def test_heads_and_bootstrap_enter_a_models_key_only_where_they_change_it():
+    def key(*overrides: str) -> str:
+        cfg = load(list(overrides))
+        return train_key(cfg, "teacher", "data", cfg.teacher_models()[0], 0)
+
+    single = key()
+    assert key("train.bootstrap=false") == single  # one head: nothing to resample
+    multi = key("model.ensemble_heads=4")
+    assert multi != single
+    assert key("model.ensemble_heads=4", "train.bootstrap=false") not in (single, multi)
 
 
 @pytest.mark.parametrize("name", list(PRESETS))

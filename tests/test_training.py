@@ -3,13 +3,15 @@ up then decays, and `step` is one plain optimiser step."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
 from losses.groundtruth import groundtruth_loss
 from models.presets import get_preset
 from models.wayformer import Wayformer
-from orchestration.training import optimizer, step, validate
+from orchestration.training import TrainJob, _loss, optimizer, step, validate
 from scenes import stats, synthetic
 from scenes.schema import SceneSizes
 from scenes.shards import collate
@@ -71,3 +73,25 @@ def test_step_clips_the_gradient_and_returns_the_loss() -> None:
     loss = (model(torch.tensor([[100.0]])) ** 2).sum()  # gradient 2e4
     assert step(model, loss, opt, schedule, grad_clip=0.5) == pytest.approx(1e4)
     assert model.weight.item() == pytest.approx(0.5)  # moved by the clipped norm only
+
+
+def test_the_gt_loss_of_a_multi_head_model_resamples_per_head_unless_told_not(data) -> None:
+    train, _ = data
+    batch = {k: v[:32] for k, v in train.items()}
+    model_cfg = replace(get_preset("tiny"), ensemble_heads=3)
+    torch.manual_seed(0)
+    model = Wayformer(model_cfg, SIZES, stats.compute([train], dt=0.1))
+    job = TrainJob(
+        kind="gt", model=model_cfg, sizes=SIZES, stats=model.stats, seed=0, epochs=1,
+        batch_size=32, lr=1e-3, warmup_steps=0, weight_decay=0.0, grad_clip=1.0,
+        torch_threads=1, train_rows=32, val_paths=[], val_examples=32, eval_modes=6,
+    )  # fmt: skip
+    fut, valid = batch["fut_xy"], batch["fut_valid"]
+    heads = model.heads(model(batch))
+    each_once = torch.stack([groundtruth_loss(h, fut, valid) for h in heads]).mean()
+    gen = torch.Generator
+    resampled = _loss(model, batch, job, gen().manual_seed(1))
+    assert not torch.allclose(resampled, each_once)
+    torch.testing.assert_close(resampled, _loss(model, batch, job, gen().manual_seed(1)))
+    off = replace(job, bootstrap=False)
+    torch.testing.assert_close(_loss(model, batch, off, gen().manual_seed(1)), each_once)
