@@ -337,10 +337,10 @@ def parse_teacher(text: str) -> list[tuple[str, WayformerConfig]]:
         "teachers",
         f"unknown preset {name!r} in {text!r}; presets: {', '.join(PRESETS)}",
     )
-    modes, _, heads = sizes.partition("x")
-    for what, value in (("modes after ':'", modes), ("heads after 'x'", heads)):
+    modes, x, heads = sizes.partition("x")
+    for what, value, given in (("modes after ':'", modes, False), ("heads after 'x'", heads, x)):
         _check(
-            not value or (value.isdigit() and int(value) >= 1),
+            (not value and not given) or (value.isdigit() and int(value) >= 1),
             "teachers",
             f"the {what} must be an integer >= 1, got {text!r}",
         )

@@ -107,6 +107,7 @@ def test_every_model_preset_is_valid(name):
         ("teachers=[tiny*two]", "teachers"),
         ("teachers=[tiny:8x0*2]", "teachers"),
         ("teachers=[tiny:xx*2]", "teachers"),
+        ("teachers=[tiny:8x*2]", "teachers"),
         ("model.ensemble_heads=0", "model.ensemble_heads"),
         ("student.ensemble_heads=2", "student.ensemble_heads"),  # heads are for teachers
         ("data=av2", "data.root"),
