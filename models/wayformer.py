@@ -136,13 +136,12 @@ class _Block(nn.Module):
 
 
 class _Decoder(nn.Module):
-    """One predictor head: N mode queries attend to the latents, then the GMM outputs."""
+    """One predictor head: its N mode queries attend to the latents, then the GMM outputs."""
 
     def __init__(self, cfg: WayformerConfig, future: int) -> None:
         super().__init__()
         d = cfg.d_model
         self.num_modes, self.future, self.bound = cfg.num_modes, future, cfg.log_std_bound
-        self.mode_queries = _embedding(cfg.num_modes, d)
         self.decoder = nn.ModuleList(
             _Block(cfg, self_attn=True, cross_attn=True) for _ in range(cfg.num_decoder_layers)
         )
@@ -151,12 +150,16 @@ class _Decoder(nn.Module):
         self.traj_head = _mlp(d, d, future * 4)
 
     def forward(
-        self, latents: torch.Tensor, prior: torch.Tensor, scale: torch.Tensor
+        self,
+        queries: torch.Tensor,
+        latents: torch.Tensor,
+        prior: torch.Tensor,
+        scale: torch.Tensor,
     ) -> TrajectoryMixture:
-        """`latents [B, Q, D]`, the kinematic prior `[B, N, T, 2]` and residual scale `[T, 1]`
-        -> this head's mixture `[B]` of N modes."""
+        """This head's mode `queries [N, D]`, `latents [B, Q, D]`, the kinematic prior
+        `[B, N, T, 2]` and residual scale `[T, 1]` -> its mixture `[B]` of N modes."""
         b = latents.shape[0]
-        modes = self.mode_queries.expand(b, -1, -1)
+        modes = queries.expand(b, -1, -1)
         for block in self.decoder:
             modes = block(modes, latents)
         modes = self.out_norm(modes)
@@ -168,12 +171,12 @@ class _Decoder(nn.Module):
         )
 
 
-_DECODER_NAMES = ("mode_queries", "decoder.", "out_norm.", "logit_head.", "traj_head.")
+_DECODER_NAMES = ("decoder.", "out_norm.", "logit_head.", "traj_head.")
 
 
 def _single_decoder_names(module: nn.Module, state: dict, prefix: str, *args: object) -> None:
-    """Checkpoints written before models had E heads name the one decoder's parameters at the
-    top level (`mode_queries`, `decoder.0...`); they are head 0's (`decoders.0.mode_queries`)."""
+    """Checkpoints written before models had E heads name the one decoder's modules at the top
+    level (`decoder.0...`, `traj_head...`); they are head 0's (`decoders.0.decoder.0...`)."""
     for name in list(state):
         rest = name[len(prefix) :]
         if name.startswith(prefix) and rest.startswith(_DECODER_NAMES):
@@ -234,6 +237,11 @@ class Wayformer(nn.Module):
             for i in range(config.num_encoder_layers)
         )
         # E decoders, each initialised at random (so the heads start apart, as the paper's).
+        # Their mode queries [E * N, D] stay one parameter of the model itself, where a
+        # single-head model always had them: parameters are listed in registration order, own
+        # ones first, and the gradient-norm clip sums over that order, so moving them would
+        # change a single-head model's float rounding and, amplified over training, the model.
+        self.mode_queries = _embedding(config.ensemble_heads * config.num_modes, d)
         self.decoders = nn.ModuleList(
             _Decoder(config, sizes.future) for _ in range(config.ensemble_heads)
         )
@@ -264,7 +272,10 @@ class Wayformer(nn.Module):
         now = batch["hist_xy"][:, -1], batch["hist_vel"][:, -1]
         prior = fan_means(*now, self.fan_speed, self.fan_turn, self.stats.dt, self.sizes.future)
         scale = self.residual_scale[:, None]  # [T, 1]
-        heads = [head(latents, prior, scale) for head in self.decoders]
+        queries = self.mode_queries.split(self.config.num_modes)
+        heads = [
+            head(q, latents, prior, scale) for head, q in zip(self.decoders, queries, strict=True)
+        ]
         return heads[0] if len(heads) == 1 else TrajectoryMixture.combine(heads)
 
     def heads(self, output: TrajectoryMixture) -> list[TrajectoryMixture]:

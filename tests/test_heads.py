@@ -33,9 +33,12 @@ def _close(a: TrajectoryMixture, b: TrajectoryMixture, atol: float = 1e-5) -> No
 
 def _head_as_model(model: Wayformer, head: int) -> Wayformer:
     """A single-head Wayformer with `model`'s encoder and its head `head`'s decoder."""
+    n = model.config.num_modes
     state = {}
     for name, value in model.state_dict().items():
-        if not name.startswith("decoders."):
+        if name == "mode_queries":
+            state[name] = value[head * n : (head + 1) * n]
+        elif not name.startswith("decoders."):
             state[name] = value
         elif name.startswith(f"decoders.{head}."):
             state["decoders.0." + name.split(".", 2)[2]] = value
@@ -74,7 +77,7 @@ def test_checkpoints_from_before_heads_load_as_head_zero() -> None:
     model = _model(1).eval()
     # the names a single decoder had at the top level before models had heads
     old = {k.replace("decoders.0.", ""): v for k, v in model.state_dict().items()}
-    assert "mode_queries" in old and not any(k.startswith("decoders.") for k in old)
+    assert "traj_head.0.weight" in old and not any(k.startswith("decoders.") for k in old)
     fresh = _model(1, seed=1).eval()
     fresh.load_state_dict(old)
     batch = random_batch(SIZE, 2)
@@ -125,8 +128,10 @@ def test_bootstrap_resamples_pull_identical_heads_apart(bootstrap: bool) -> None
     when each sees its own resample: the resamples, not only the initialisation, make the
     heads differ."""
     model = _model(2).train()
-    head0 = {k: v for k, v in model.decoders[0].state_dict().items()}
-    model.decoders[1].load_state_dict(head0)
+    model.decoders[1].load_state_dict(model.decoders[0].state_dict())
+    with torch.no_grad():
+        n = model.config.num_modes
+        model.mode_queries[n:] = model.mode_queries[:n]
     batches = [random_batch(SIZE, 16, seed=s) for s in range(15)]
     g = torch.Generator().manual_seed(0)
     weights = [bootstrap_weights(2, 16, g) if bootstrap else torch.ones(2, 16) for _ in batches]
