@@ -169,3 +169,17 @@ def test_flops_count_the_shared_encoder_once() -> None:
     head = two - one
     assert 0 < head < one  # a head costs less than the whole model
     assert four == pytest.approx(one + 3 * head)  # linear in E: the encoder counted once
+
+
+def test_a_single_head_model_lists_its_parameters_in_the_order_it_had_before_heads() -> None:
+    """The optimiser and the gradient-norm clip walk the parameters in this order, and a clip
+    that sums in another order rounds differently, which training amplifies into another model:
+    the model's own parameters first (mode queries last among them), then its modules, the one
+    decoder's right after the encoder, as before heads existed."""
+    names = [n for n, _ in _model(1).named_parameters()]
+    assert names[:4] == ["time_embedding", "null_token", "latents", "mode_queries"]
+    last_encoder = max(i for i, n in enumerate(names) if n.startswith("encoder."))
+    head = names[last_encoder + 1 :]
+    assert head and all(n.startswith("decoders.0.") for n in head)
+    stripped = [n.removeprefix("decoders.0.").split(".")[0] for n in head]
+    assert list(dict.fromkeys(stripped)) == ["decoder", "out_norm", "logit_head", "traj_head"]
