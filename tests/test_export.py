@@ -61,6 +61,18 @@ def test_exports_reproduce_the_eager_model_with_named_inputs_and_a_dynamic_batch
     assert logits.shape == (5, 6) and mean.shape == log_std.shape == (5, 6, SIZE.future, 2)
 
 
+def test_a_multi_head_teacher_exports_with_every_heads_modes(tmp_path):
+    torch.manual_seed(0)
+    m = Wayformer(replace(get_preset("tiny"), ensemble_heads=2), SIZE, stats(SIZE)).eval()
+    val = batches(8, 3)
+    write("heads", m, next(val()), tmp_path)
+    check = compare(runtimes(m, tmp_path, "heads")(1), val, min_ade_scorer(load()))
+    assert all(gap <= 1e-4 for gap in check.gaps.values()), check.gaps
+    program = torch.export.load(tmp_path / "heads.pt2").module()
+    logits, mean, _ = program(*(random_batch(SIZE, 2, seed=5)[k] for k in INPUT_KEYS))
+    assert logits.shape == (2, 12) and mean.shape == (2, 12, SIZE.future, 2)
+
+
 class Drifting(Wayformer):
     """Shifts its means by how often it has been called: Python state, which a capture reads
     once and bakes into the graph as a constant, while the eager model keeps counting."""
