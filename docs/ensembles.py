@@ -1,8 +1,9 @@
-"""The README's table and figure of ensembles of several kinds, from four runs' results.csv.
+"""The README's table and figure of ensembles of several kinds, from six runs' results.csv.
 
 Each run wrote its own results/ folder (copied to docs/results/ensembles/<kind>/); this reads them
 side by side: replicas of one single-head preset, replicas of 4-head models with and without the
-heads' bootstrap, and a heterogeneous ensemble. Rows are mean ± sd (population, as the run's own
+heads' bootstrap (twice: the first draw trained along another float-rounding path, see the
+README), and a heterogeneous ensemble. Rows are mean ± sd (population, as the run's own
 tables) over the members of a group (teacher seeds, teacher subsets, student seeds).
 
     python docs/ensembles.py    # prints the table, writes docs/results/ensembles/flops.png
@@ -37,6 +38,14 @@ KINDS = {
     ),
     "heads4-no-bootstrap": (
         "K × 4 heads, no bootstrap",
+        {"teacher": "1 × 4", "ensemble-K=2": "2 × 4", "student-K=2": "student of 2 × 4"},
+    ),
+    "heads4-first-draw": (
+        "K × 4 heads, bootstrap, first draw",
+        {"teacher": "1 × 4", "ensemble-K=2": "2 × 4", "student-K=2": "student of 2 × 4"},
+    ),
+    "heads4-no-bootstrap-first-draw": (
+        "K × 4 heads, no bootstrap, first draw",
         {"teacher": "1 × 4", "ensemble-K=2": "2 × 4", "student-K=2": "student of 2 × 4"},
     ),
     "heterogeneous": (

@@ -2,7 +2,7 @@ K: 2
 seed: 0
 seeds: []
 teachers: []
-output: /work/runs/hybrid
+output: /work/runs/kinds2
 data:
   name: synthetic
   root: ''
@@ -54,6 +54,7 @@ train:
   warmup_steps: 100
   weight_decay: 0.01
   grad_clip: 0.25
+  bootstrap: true
   val_examples: 512
   num_workers: 1
   cpus_per_worker: 1.0
