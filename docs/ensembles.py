@@ -21,6 +21,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 HERE = Path(__file__).parent / "results" / "ensembles"
+# the rows of a K=2 run of 4-head teachers
+HEADS4 = {"teacher": "1 × 4", "ensemble-K=2": "2 × 4", "student-K=2": "student of 2 × 4"}
 # folder -> (label, {group in its results.csv -> the row's name in the table})
 KINDS = {
     "replicas": (
@@ -34,19 +36,19 @@ KINDS = {
     ),
     "heads4": (
         "K × 4 heads, bootstrap",
-        {"teacher": "1 × 4", "ensemble-K=2": "2 × 4", "student-K=2": "student of 2 × 4"},
+        HEADS4,
     ),
     "heads4-no-bootstrap": (
         "K × 4 heads, no bootstrap",
-        {"teacher": "1 × 4", "ensemble-K=2": "2 × 4", "student-K=2": "student of 2 × 4"},
+        HEADS4,
     ),
     "heads4-first-draw": (
         "K × 4 heads, bootstrap, first draw",
-        {"teacher": "1 × 4", "ensemble-K=2": "2 × 4", "student-K=2": "student of 2 × 4"},
+        HEADS4,
     ),
     "heads4-no-bootstrap-first-draw": (
         "K × 4 heads, no bootstrap, first draw",
-        {"teacher": "1 × 4", "ensemble-K=2": "2 × 4", "student-K=2": "student of 2 × 4"},
+        HEADS4,
     ),
     "heterogeneous": (
         "cpu_teacher + student members",
@@ -82,17 +84,16 @@ def table() -> str:
     """The markdown table: the floors once, then every kind's rows."""
     head = ["kind", "teachers × heads", "n", *COLUMNS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    first = _read(next(iter(KINDS)))
-    for group, name in FLOORS.items():
-        rows = first[group]
+
+    def line(label: str, name: str, rows: list[dict[str, float]]) -> str:
         cells = [_cell([r[c] for r in rows]) for c in COLUMNS]
-        lines.append(f"| {name} | – | {len(rows)} | " + " | ".join(cells) + " |")
+        return f"| {label} | {name} | {len(rows)} | " + " | ".join(cells) + " |"
+
+    first = _read(next(iter(KINDS)))
+    lines += [line(name, "–", first[group]) for group, name in FLOORS.items()]
     for folder, (label, names) in KINDS.items():
         groups = _read(folder)
-        for group, name in names.items():
-            rows = groups[group]
-            cells = [_cell([r[c] for r in rows]) for c in COLUMNS]
-            lines.append(f"| {label} | {name} | {len(rows)} | " + " | ".join(cells) + " |")
+        lines += [line(label, name, groups[group]) for group, name in names.items()]
     return "\n".join(lines)
 
 

@@ -179,20 +179,19 @@ def model_flops(spec: EvalSpec, batch: dict[str, torch.Tensor]) -> dict[str, flo
     models = load_models([*spec.teachers, *spec.models.values()])
     inputs = {k: batch[k] for k in INPUT_KEYS}
     k = len(spec.teachers)
-    per_architecture: dict[str, float] = {}  # teachers of one preset are counted once
-    for m in models[:k]:
-        if repr(m.config) not in per_architecture:
-            per_architecture[repr(m.config)] = forward_flops(m, inputs)
-    flops = [per_architecture[repr(m.config)] for m in models[:k]]
+    counted: dict[str, float] = {}  # models of one architecture are counted once
+
+    def flops(model: Wayformer) -> float:
+        if repr(model.config) not in counted:
+            counted[repr(model.config)] = forward_flops(model, inputs)
+        return counted[repr(model.config)]
+
     first = models[0]
-    single = Wayformer(replace(first.config, ensemble_heads=1), first.sizes, first.stats)
-    reference = forward_flops(single, inputs)
-    teachers = [f / reference for f in flops]
+    reference = flops(Wayformer(replace(first.config, ensemble_heads=1), first.sizes, first.stats))
+    teachers = [flops(m) / reference for m in models[:k]]
     out = {f"teacher#{i}": f for i, f in enumerate(teachers)}
     out.update({r.name: sum(teachers[i] for i in r.members) for r in spec.readings})
-    out.update(
-        {n: forward_flops(m, inputs) / reference for n, m in zip(names, models[k:], strict=True)}
-    )
+    out.update({n: flops(m) / reference for n, m in zip(names, models[k:], strict=True)})
     return out
 
 
