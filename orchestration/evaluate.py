@@ -179,12 +179,12 @@ def model_flops(spec: EvalSpec, batch: dict[str, torch.Tensor]) -> dict[str, flo
     models = load_models([*spec.teachers, *spec.models.values()])
     inputs = {k: batch[k] for k in INPUT_KEYS}
     k = len(spec.teachers)
-    counted: dict[str, float] = {}  # models of one architecture are counted once
+    counted: dict[str, float] = {}  # models of one architecture (and repr) are counted once
 
-    def flops(model: Wayformer) -> float:
-        if repr(model.config) not in counted:
-            counted[repr(model.config)] = forward_flops(model, inputs)
-        return counted[repr(model.config)]
+    def flops(model: torch.nn.Module) -> float:
+        if repr(model) not in counted:
+            counted[repr(model)] = forward_flops(model, inputs)
+        return counted[repr(model)]
 
     first = models[0]
     reference = flops(Wayformer(replace(first.config, ensemble_heads=1), first.sizes, first.stats))

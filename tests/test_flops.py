@@ -9,6 +9,7 @@ from torch import nn
 
 from models.ensemble import Ensemble
 from models.flops import forward_flops, relative_flops
+from models.physics import ConstantVelocity
 from models.presets import PRESETS, get_preset
 from models.wayformer import Wayformer
 from orchestration import checkpoints
@@ -80,10 +81,15 @@ def test_a_heterogeneous_ensemble_costs_the_sum_of_its_members(tmp_path) -> None
         checkpoints.save(str(tmp_path / name), model, {})
         paths.append(str(tmp_path / name))
         flops.append(forward_flops(model, batch))
+    # the scored models include the physics baselines, which have no architecture to share
+    physics = str(tmp_path / "cv")
+    checkpoints.save(physics, ConstantVelocity(SIZES["full"].future, 0.1))
     both = Reading("ensemble-K=2-1xtiny+1xcpu_teacher#0", (0, 1), 1.0, Reduction())
-    spec = EvalSpec(paths, [], {"student#0": paths[0]}, [both], 6, Reduction(), 0, None)
+    scored = {"student#0": paths[0], "constant-velocity#0": physics}
+    spec = EvalSpec(paths, [], scored, [both], 6, Reduction(), 0, None)
     got = model_flops(spec, batch)
     ratio = flops[1] / flops[0]
     assert ratio > 2 and got["teacher#0"] == 1.0 and got["student#0"] == 1.0
+    assert got["constant-velocity#0"] == 0.0  # element-wise only: no matmul
     assert got["teacher#1"] == pytest.approx(ratio)
     assert got[both.name] == pytest.approx(1.0 + ratio)
