@@ -27,13 +27,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import types
 from functools import partial
-from pathlib import Path
 
 import torch
 
 from benchmarks.aggregate_reference import reference_em, reference_kmeans
+from benchmarks.old_code import ROOT, module_at
 from benchmarks.timing import timed
 from models.aggregate import _horizon_steps, aggregate, endpoint_nms
 from models.mixture import TrajectoryMixture
@@ -42,7 +41,6 @@ K, N_T, T = 20, 64, 80
 THRESHOLD, ITERATIONS = 2.0, 8
 # main before the k-means refinement and the numba backend (soft EM, float32 [N, N] cover).
 OLD_COMMIT = "6d2e5b00c92d5a7b46ca8bddbe6c03f58cbafe22"
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def ensemble_like(batch: int, seed: int = 0) -> TrajectoryMixture:
@@ -61,16 +59,8 @@ def ensemble_like(batch: int, seed: int = 0) -> TrajectoryMixture:
 
 def old_aggregate():
     """`aggregate` as it was at `OLD_COMMIT` (from git), or None outside a git checkout."""
-    try:
-        source = subprocess.run(
-            ["git", "show", f"{OLD_COMMIT}:models/aggregate.py"],
-            cwd=ROOT, capture_output=True, text=True, check=True,
-        ).stdout  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    module = types.ModuleType("aggregate_old")
-    exec(compile(source, f"models/aggregate.py@{OLD_COMMIT[:7]}", "exec"), module.__dict__)
-    return module.aggregate
+    module = module_at(OLD_COMMIT, "models/aggregate.py")
+    return None if module is None else module.aggregate
 
 
 def gap(got: TrajectoryMixture, want: TrajectoryMixture) -> float:

@@ -98,7 +98,10 @@ class _Attention(nn.Module):
         k, v = self.kv(context).view(b, -1, 2, h, d_head).permute(2, 0, 3, 1, 4)  # [B, h, S, d]
         scores = q @ k.transpose(-1, -2)  # [B, h, Q, S]
         if mask is not None:
-            scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+            # -inf added rather than filled in: the same scores, and the backward of an add is
+            # the gradient as it is, where a fill's is a second pass over [B, h, Q, S]
+            hidden = torch.zeros_like(mask, dtype=scores.dtype).masked_fill_(~mask, float("-inf"))
+            scores = scores + hidden[:, None, None, :]
         attn = F.dropout(scores.softmax(-1), self.dropout, self.training)
         return self.out((attn @ v).transpose(1, 2).reshape(b, q_len, d))
 
@@ -343,16 +346,26 @@ class Wayformer(nn.Module):
     ) -> torch.Tensor:
         """One token per polyline `[B, P, D]` from points `xy [B, P, L, 2]`, `valid [B, P, L]`.
 
-        PointNet-style: a shared layer per point, a max over the polyline's valid points, then
-        a layer on the pooled feature (a second per-point layer would cost L times as much).
-        The per-point features are >= 0 after the ReLU, so zeroing invalid points leaves the
-        max over the valid ones (and 0 for a polyline without any). `max` rather than `amax`:
-        the same values, but its backward scatters to one index per maximum instead of
-        comparing the whole `[B, P, L, D]` tensor against it (twice as fast on CPU); the two
-        differ only where two points tie exactly, where either is a valid subgradient.
+        PointNet-style: a shared layer per point, ReLU, a max over the polyline's valid points
+        (0 for a polyline without any), then a layer on the pooled feature (a second per-point
+        layer would cost L times as much).
+
+        The per-point tensor `[B, P, L, D]` is the largest of a forward, and autograd through it
+        (the weight gradient over all B * P * L points, the max's scatter into a zero tensor of
+        that size) was about a quarter of a `cpu_teacher` training step on CPU. But ReLU and the
+        bias are monotone, so they commute with the max, and only one point per polyline and
+        channel wins it. So the winners are found without gradients, and the pooled values are
+        recomputed from the winning points' features, `[B, P, D, 4]`: forward values and
+        gradients are those of ReLU(layer(point)) * valid, max over points, to float rounding
+        (`test_wayformer` pins it), and the backward never touches the big tensor.
         """
         step = torch.cat([xy[:, :, 1:] - xy[:, :, :-1], torch.zeros_like(xy[:, :, :1])], 2)
         step_valid = valid & torch.cat([valid[:, :, 1:], torch.zeros_like(valid[:, :, :1])], 2)
-        points = torch.relu(self.map_point_proj(torch.cat([xy, step * step_valid[..., None]], -1)))
-        pooled = (points * valid[..., None]).max(2).values
+        features = torch.cat([xy, step * step_valid[..., None]], -1)  # [B, P, L, 4]
+        weight, bias = self.map_point_proj.weight, self.map_point_proj.bias  # [D, 4], [D]
+        with torch.no_grad():
+            scores = (features @ weight.T).masked_fill_(~valid[..., None], float("-inf"))
+            best = scores.max(2).indices  # [B, P, D]: the winning point of each channel
+        winners = features.gather(2, best[..., None].expand(*best.shape, features.shape[-1]))
+        pooled = torch.relu((winners * weight).sum(-1) + bias) * valid.any(-1, keepdim=True)
         return self.map_poly_proj(pooled) + self.map_type_embedding(map_type)

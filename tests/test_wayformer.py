@@ -235,3 +235,40 @@ def test_stats_must_cover_every_future_step_and_mode() -> None:
         Wayformer(get_preset("tiny"), s, dataclasses.replace(stats(s), residual=(1.0,)))
     with pytest.raises(ValueError, match="fan has 2 modes"):
         Wayformer(get_preset("tiny"), s, dataclasses.replace(stats(s), fan=((1.0, 0.0),) * 2))
+
+
+def _map_tokens_plainly(model: Wayformer, xy, valid, map_type) -> torch.Tensor:
+    """The map tokens as the docstring defines them: ReLU(layer(point)) * valid, max, layer."""
+    step = torch.cat([xy[:, :, 1:] - xy[:, :, :-1], torch.zeros_like(xy[:, :, :1])], 2)
+    step_valid = valid & torch.cat([valid[:, :, 1:], torch.zeros_like(valid[:, :, :1])], 2)
+    features = torch.cat([xy, step * step_valid[..., None]], -1)
+    points = torch.relu(model.map_point_proj(features))
+    pooled = (points * valid[..., None]).max(2).values
+    return model.map_poly_proj(pooled) + model.map_type_embedding(map_type)
+
+
+def test_map_tokens_equal_the_plain_formula_in_value_and_gradient() -> None:
+    model = _model("cpu_teacher").train()
+    batch = random_batch(SIZES["full"], 6, seed=3)
+    valid = batch["map_valid"].clone()
+    valid[0] = False  # an example without a map, and empty polylines in the others
+    valid[1, :3] = False
+    valid[2, :, 5:] = False
+    assert valid.any() and not valid.all()
+    xy = batch["map_xy"] / model.stats.position
+    grads = []
+    for tokens in (model._map_tokens, lambda *a: _map_tokens_plainly(model, *a)):
+        model.zero_grad(set_to_none=True)
+        out = tokens(xy, valid, batch["map_type"])
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        grads.append(
+            (out.detach(), [p.grad.clone() for p in model.parameters() if p.grad is not None])
+        )
+    (fast, fast_grads), (plain, plain_grads) = grads
+    assert torch.allclose(fast, plain, atol=1e-6, rtol=1e-6)
+    # an empty polyline is ReLU(-inf) = 0 pooled: its token is the pooled layer's bias + type
+    empty = model.map_poly_proj.bias + model.map_type_embedding(batch["map_type"][0, 0])
+    assert torch.allclose(fast[0, 0], empty, atol=1e-6)
+    assert len(fast_grads) == len(plain_grads) == 5  # both map layers and the type embedding
+    for a, b in zip(fast_grads, plain_grads, strict=True):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-5)
