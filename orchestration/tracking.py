@@ -6,9 +6,10 @@ makes one: an identical rerun adds no runs, `K=5` after `K=4` adds one teacher r
 pipeline that reuses models references their runs (tags `models`, `teacher_runs`) instead of
 copying them. A killed training run continues in its own MLflow run when Ray resumes it.
 
-The driver creates every run and hands `RunRef`s to Ray workers, which log through an
-`MlflowClient` bound to the absolute tracking URI: workers run in another cwd, so nothing may
-depend on MLflow's implicit `./mlflow.db` default or on an active-run context.
+The driver creates every run and logs into it through an `MlflowClient` bound to the absolute
+tracking URI (Ray workers run in another cwd, so nothing may depend on MLflow's implicit
+`./mlflow.db` default or on an active-run context). Training workers do not import MLflow: they
+send what they log through `orchestration.runlog`, and the driver applies it (`Tracker.apply`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import os
 import subprocess
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from mlflow.utils.mlflow_tags import (
 from pyarrow.fs import FileSelector
 
 from orchestration.config import ConfigError, fingerprint
+from orchestration.runlog import Event, Relay, RunLog
 from scenes.shards import filesystem
 
 # MLflow 3's UI opens an experiment on the page of its kind (the tag is read by the UI; the
@@ -142,7 +144,7 @@ class DataInput:
 
 @dataclass(frozen=True)
 class RunRef:
-    """What a Ray worker needs to log into a run the driver created (picklable)."""
+    """A handle on one run of a tracking store (picklable)."""
 
     tracking_uri: str
     run_id: str
@@ -157,10 +159,6 @@ class RunRef:
         now = int(time.time() * 1000)
         batch = [Metric(k, float(v), now, step or 0) for k, v in metrics.items()]
         self.client().log_batch(self.run_id, metrics=batch)
-
-    def started(self) -> None:
-        """Marks the run RUNNING (a queued model's run waits as SCHEDULED until its turn)."""
-        self.client().update_run(self.run_id, status="RUNNING")
 
     def log_params(self, params: Mapping[str, Any]) -> None:
         """Logs params (MLflow refuses a changed value, accepts the same one again)."""
@@ -195,6 +193,8 @@ class Tracker:
             self.client.set_experiment_tag(self.experiment_id, *EXPERIMENT_KIND)
         self._source = source_tags()
         self._inputs_lock = threading.Lock()
+        self._relay: Relay | None = None  # made when a worker first needs a RunLog
+        self._relay_lock = threading.Lock()
         self.parent_key = key
         self.parent = RunRef(tracking_uri, "")  # the parent has no parent
         ref, created = self.run(run_name, tags.get("stage", "pipeline"), key, flatten(params), tags)
@@ -249,6 +249,29 @@ class Tracker:
     def ref(self, run_id: str) -> RunRef:
         """A handle on an existing run of this store."""
         return RunRef(self.uri, run_id)
+
+    def run_log(self, ref: RunRef) -> RunLog:
+        """The handle a Ray worker logs into `ref` through, without MLflow (see `drain`)."""
+        with self._relay_lock:  # queues open their runs in threads: one relay for all
+            if self._relay is None:
+                self._relay = Relay()
+        return self._relay.log(ref.run_id)
+
+    def drain(self) -> None:
+        """Logs what workers sent through their `RunLog`s so far; returns when it is logged."""
+        if self._relay is not None:
+            with self._relay_lock:  # one taker at a time, so a caller never returns early
+                self.apply(self._relay.take())
+
+    def apply(self, events: Iterable[Event]) -> None:
+        """Logs events of `orchestration.runlog`, in order."""
+        for run_id, kind, payload in events:
+            if kind == "status":
+                self.client.update_run(run_id, status=payload)
+            elif kind == "params":
+                self.ref(run_id).log_params(payload)
+            else:
+                self.ref(run_id).log_metrics(*payload)
 
     def set_status(self, ref: RunRef, status: str) -> None:
         """RUNNING (e.g. a killed training run found again, which Ray resumes) or SCHEDULED (a

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 import posixpath
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -32,6 +33,7 @@ from typing import Any
 import ray
 import ray.train
 from ray.train.torch import TorchTrainer
+from ray.train.v2._internal.callbacks.datasets import DatasetsCallback
 
 from models.presets import PRESETS, WayformerConfig
 from models.wayformer import Wayformer
@@ -151,6 +153,40 @@ class _Pending:
     cost: float  # parameters x examples seen: what balances the queues
 
 
+class _Trainer(TorchTrainer):
+    """A `TorchTrainer` without Ray Data's part: our workers read their shards from storage,
+    yet Train V2 starts a `DatasetManager` actor for every run, datasets or not (a process and
+    ~3 s of CPU per worker group on this machine, which two starting trainers share 2 cores
+    with). `test_trainers` checks that no such actor starts."""
+
+    def _create_default_callbacks(self) -> list:
+        callbacks = super()._create_default_callbacks()
+        return [c for c in callbacks if not isinstance(c, DatasetsCallback)]
+
+
+class _Drain:
+    """Logs what training workers send (`Tracker.drain`) every `every` seconds while a stage
+    trains, and once more at its end."""
+
+    def __init__(self, tracker: Tracker, every: float = 2.0) -> None:
+        self.tracker, self.every = tracker, every
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="runlog", daemon=True)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.every):
+            self.tracker.drain()
+
+    def __enter__(self) -> _Drain:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.tracker.drain()
+
+
 def _record_path(output: str, key: str) -> str:
     return f"{output}/models/{key}.json"
 
@@ -202,10 +238,11 @@ def _fit_queue(
     for position, p in enumerate(queue):
         status = "RUNNING" if position == 0 else "SCHEDULED"  # a resumed run is running again
         tracker.set_status(p.ref, status)
-        jobs.append(replace(p.launch.job, run=p.ref, progress=display.reporter(p.launch.name)))
+        log = tracker.run_log(p.ref)
+        jobs.append(replace(p.launch.job, run=log, progress=display.reporter(p.launch.name)))
     keys = [p.launch.key for p in queue]
     name = queue[0].launch.name + (f"+{len(queue) - 1}" if len(queue) > 1 else "")
-    trainer = TorchTrainer(
+    trainer = _Trainer(
         train_loop,
         train_loop_config={"jobs": jobs},
         scaling_config=ray.train.ScalingConfig(
@@ -229,10 +266,12 @@ def _fit_queue(
     try:
         result = trainer.fit()
     except Exception:
+        tracker.drain()
         for p in queue:
             display.done(p.launch.name, {}, failed=True)
             tracker.finish(p.ref, "FAILED")
         raise
+    tracker.drain()  # the workers' last metrics, before the runs end
     finals = {m["model"]: (c, m) for c, m in result.best_checkpoints or [] if m.get("final")}
     out = []
     for index, p in enumerate(queue):
@@ -265,9 +304,11 @@ def fit_all(
         progress.current().queued(launch.name)
     opened = [_open(launch, output, tracker) for launch in launches]
     pending = [o for o in opened if isinstance(o, _Pending)]
-    plan = queues([p.cost for p in pending], parallel_slots(train)) if pending else []
+    if not pending:  # every model was trained before
+        return [o for o in opened if isinstance(o, Trained)]
+    plan = queues([p.cost for p in pending], parallel_slots(train))
     trained: dict[str, Trained] = {}
-    with ThreadPoolExecutor(max_workers=max(1, len(plan))) as pool:
+    with _Drain(tracker), ThreadPoolExecutor(max_workers=len(plan)) as pool:
         futures = [
             pool.submit(_fit_queue, [pending[i] for i in q], train, output, tracker) for q in plan
         ]

@@ -37,7 +37,7 @@ from models.presets import WayformerConfig
 from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
 from orchestration.progress import Progress
-from orchestration.tracking import RunRef
+from orchestration.runlog import RunLog
 from scenes.schema import SceneSizes
 from scenes.shards import iter_batches
 from scenes.stats import DataStats
@@ -67,7 +67,7 @@ class TrainJob:
         val_examples: How many val examples to score.
         eval_modes: Modes the val minADE/minFDE read (aggregated down to).
         loss: The distillation loss (distill only).
-        run: MLflow run to log per-epoch metrics into (rank 0).
+        run: MLflow run to log per-epoch metrics into (rank 0), through the driver.
         progress: Where rank 0 reports steps, loss and val minADE for the live display.
         fail_marker: If set, the first attempt dies at `fail_epoch` and leaves this file.
         fail_epoch: See fail_marker.
@@ -93,7 +93,7 @@ class TrainJob:
     repeat: dict[str, np.ndarray] = field(default_factory=dict)
     bootstrap: bool = True
     loss: LossConfig | None = None
-    run: RunRef | None = None
+    run: RunLog | None = None
     progress: Progress = field(default_factory=Progress)
     fail_marker: str = ""
     fail_epoch: int = -1

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
+from ray.util.state import list_actors
 
 from models.wayformer import INPUT_KEYS
 from orchestration import checkpoints
@@ -279,6 +280,9 @@ def test_worker_death_restores_from_last_checkpoint(tmp_path):
     first = torch.load(Path(teachers[0].checkpoint) / "model.pt", weights_only=True)
     second = torch.load(Path(teachers[1].checkpoint) / "model.pt", weights_only=True)
     assert any(not torch.equal(first[k], second[k]) for k in first)  # two models, not one
+    # our trainers start no Ray Data actor (their workers read the shards from storage)
+    classes = {a.class_name for a in list_actors(limit=10_000)}
+    assert "RayTrainWorker" in classes and "DatasetManager" not in classes
 
 
 @pytest.mark.parametrize(
