@@ -1,6 +1,6 @@
 """Wayformer training speed and size per preset, today's model against the one before, in one run.
 
-Run from the repository root: `python -m benchmarks.bench_wayformer [--batch 16] [--threads 1]`.
+Run from the repository root: `python -m benchmarks.bench_wayformer [--batch 64] [--threads 1]`.
 
 For every preset in the registry, on the synthetic preset's sizes (H 11, T 80, A 32, P 96 x 16,
 G 8): parameter count, forward FLOPs per example and relative to the paper's teacher (the
@@ -8,7 +8,8 @@ paper's rel-FLOPs), and examples/s of one training step (forward, ground-truth l
 gradient clip, AdamW step) by wall clock and by process CPU time, for `models/wayformer.py` at
 `OLD_COMMIT` (from git) and today's, with the same weights and batch; then the ratio, and the
 largest gap between the two models' outputs (means, log stds, logits) and gradients. One
-thread by default: on 2 cores each of two trainers runs one (`train.torch_threads`).
+thread and batch 64 by default, as the trainers run on 2 cores (`train.torch_threads`,
+`train.batch_size`): a smaller batch hides what the per-point map tensor costs.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def gaps(old: torch.nn.Module, new: torch.nn.Module, batch: dict[str, torch.Tens
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--large-batch", type=int, default=4, help="batch for the paper presets")
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
