@@ -3,12 +3,15 @@
 1. K=2 teachers trained in parallel vs one after the other (wall-time ratio);
 2. K=4 teachers in one queue per slot (today's `fit_all`: a worker group trains model after
    model) vs one trainer per model, two at a time (the reference: how `fit_all` ran before);
-3. the ensemble stage with 2 actors vs 1 (wall-time ratio);
+3. the ensemble stage with 2 actors vs 1 (wall-time ratio), on the train split of a larger
+   world (`--ensemble-scenes`, by default the default run's 2,000 scenes): on the teachers' small
+   split the stage is mostly its fixed cost (Ray Data's start, actor start and model loading),
+   which more actors cannot share;
 4. the share of wall time that is Ray start-up and per-run overhead: Ray start, and the time
    outside the models' epochs (worker-group start, teardown) for sequential single-model
    trainers and for the queues.
 
-    python benchmarks/bench_dag.py [--scenes 300] [--epochs 2]
+    python -m benchmarks.bench_dag [--scenes 300] [--epochs 2] [--ensemble-scenes 2000]
 """
 
 from __future__ import annotations
@@ -65,6 +68,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--ensemble-scenes", type=int, default=2000)
     args = ap.parse_args()
     out = tempfile.mkdtemp(prefix="bench-dag-")
     base = [
@@ -96,12 +100,14 @@ def main() -> None:
     ref4_s, _ = _timed(per_model, _launches(cfg, manifest, [0, 1, 2, 3], "ref4"))
     q4_s, q4 = _timed(queued, _launches(cfg, manifest, [0, 1, 2, 3], "queue4"))
 
+    world = [*base, f"data.num_scenes={args.ensemble_scenes}"]
+    big = prepare(load(world), data_dir(load(world)))
     ensemble_s = {}
     for actors in (1, 2):
         # a new tau per measurement: a new key, so nothing is reused
-        c = load([*base, f"ensemble.actors={actors}", f"ensemble.tau={actors + 7}"])
+        c = load([*world, f"ensemble.actors={actors}", f"ensemble.tau={actors + 7}"])
         t0 = time.perf_counter()
-        build_targets(c.output, manifest, par, c.ensemble)
+        build_targets(c.output, big, par, c.ensemble)
         ensemble_s[actors] = time.perf_counter() - t0
 
     print(
@@ -114,7 +120,8 @@ def main() -> None:
     print(f"| 2 teachers in parallel | {par_s:.1f} | {seq_s / par_s:.2f}x faster |")
     print(f"| 4 teachers, a trainer per model, 2 at a time (before) | {ref4_s:.1f} | |")
     print(f"| 4 teachers, one queue per slot | {q4_s:.1f} | {ref4_s / q4_s:.2f}x faster |")
-    print(f"| ensemble stage, 1 actor | {ensemble_s[1]:.1f} | |")
+    rows = big["splits"]["train"]["examples"]
+    print(f"| ensemble stage ({rows} rows, K=2), 1 actor | {ensemble_s[1]:.1f} | |")
     print(
         f"| ensemble stage, 2 actors | {ensemble_s[2]:.1f} | "
         f"{ensemble_s[1] / ensemble_s[2]:.2f}x faster |"

@@ -153,11 +153,11 @@ class _Pending:
     cost: float  # parameters x examples seen: what balances the queues
 
 
-class _Trainer(TorchTrainer):
-    """A `TorchTrainer` without Ray Data's part: our workers read their shards from storage,
-    yet Train V2 starts a `DatasetManager` actor for every run, datasets or not (a process and
-    ~3 s of CPU per worker group on this machine, which two starting trainers share 2 cores
-    with). `test_trainers` checks that no such actor starts."""
+class ShardTrainer(TorchTrainer):
+    """A `TorchTrainer` whose workers read their own shards from storage, so without Ray Data's
+    part: Train V2 starts a `DatasetManager` actor for every run, datasets or not (a process and
+    ~3 CPU-seconds per worker group on this machine, where two starting trainers share 2 cores;
+    `benchmarks/bench_trainer_overhead.py`). `test_dag` checks that no such actor starts."""
 
     def _create_default_callbacks(self) -> list:
         callbacks = super()._create_default_callbacks()
@@ -242,7 +242,7 @@ def _fit_queue(
         jobs.append(replace(p.launch.job, run=log, progress=display.reporter(p.launch.name)))
     keys = [p.launch.key for p in queue]
     name = queue[0].launch.name + (f"+{len(queue) - 1}" if len(queue) > 1 else "")
-    trainer = _Trainer(
+    trainer = ShardTrainer(
         train_loop,
         train_loop_config={"jobs": jobs},
         scaling_config=ray.train.ScalingConfig(

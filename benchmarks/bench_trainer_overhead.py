@@ -1,0 +1,123 @@
+"""Where a Ray Train run's fixed cost goes on this machine: CPU seconds per Ray process over one
+`fit` of a training function that only sleeps, for a plain `TorchTrainer` and for ours
+(`orchestration.trainers.ShardTrainer`, which starts no Ray Data `DatasetManager`), in one run.
+
+    python -m benchmarks.bench_trainer_overhead [--sleep 8]
+
+A warm-up fit first starts what Ray makes once per session (the autoscaling coordinator), so
+both measured fits pay only what every trainer pays. The CPU seconds are read from /proc
+(Linux) for every process of the Ray instance, before and after each fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import tempfile
+import threading
+import time
+
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
+
+import ray
+import ray.train
+from ray.train.torch import TorchTrainer
+
+from orchestration import cluster
+from orchestration.config import RayConfig
+from orchestration.trainers import ShardTrainer
+
+
+def _sleep(config: dict) -> None:
+    time.sleep(config["sleep"])
+    ray.train.report({"done": 1})
+
+
+def _process_cpu() -> dict[int, tuple[str, float]]:
+    """pid -> (kind, CPU seconds) of this process and Ray's."""
+    tick, out = os.sysconf("SC_CLK_TCK"), {}
+    for pid in (int(d) for d in os.listdir("/proc") if d.isdigit()):
+        try:
+            with open(f"/proc/{pid}/cmdline") as f:
+                cmd = f.read().replace("\0", " ")
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if pid == os.getpid():
+            kind = "driver"
+        elif "ray::" in cmd:
+            kind = cmd.split()[0].removeprefix("ray::")
+        elif "raylet" in cmd or "gcs_server" in cmd or "dashboard" in cmd:
+            kind = "raylet, GCS, dashboard"
+        else:
+            continue
+        out[pid] = (kind, (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def measure(trainer_cls: type, seconds: float, storage: str) -> tuple[float, dict[str, float]]:
+    """Wall seconds of one fit and the CPU seconds it cost per process kind."""
+    seen: dict[int, tuple[str, float]] = {}
+    stop = threading.Event()
+
+    def sample() -> None:  # processes that end during the fit are caught by sampling
+        while not stop.is_set():
+            seen.update(_process_cpu())
+            time.sleep(0.2)
+
+    before = _process_cpu()
+    thread = threading.Thread(target=sample)
+    thread.start()
+    t0 = time.perf_counter()
+    trainer_cls(
+        _sleep,
+        train_loop_config={"sleep": seconds},
+        scaling_config=ray.train.ScalingConfig(num_workers=1, resources_per_worker={"CPU": 1}),
+        run_config=ray.train.RunConfig(name=f"overhead-{time.time_ns()}", storage_path=storage),
+    ).fit()
+    wall = time.perf_counter() - t0
+    time.sleep(2.0)  # teardown
+    stop.set()
+    thread.join()
+    cpu: collections.Counter[str] = collections.Counter()
+    for pid, (kind, seconds_) in seen.items():
+        cpu[kind] += seconds_ - before.get(pid, (kind, 0.0))[1]
+    return wall, dict(cpu)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sleep", type=float, default=8.0)
+    args = ap.parse_args()
+    cluster.start(RayConfig(num_cpus=2))
+    storage = tempfile.mkdtemp(prefix="bench-overhead-")
+    measure(ShardTrainer, args.sleep, storage)  # warm-up
+    runs = {name: measure(cls, args.sleep, storage) for name, cls in
+            (("TorchTrainer", TorchTrainer), ("ours", ShardTrainer))}  # fmt: skip
+    kinds = sorted(
+        {k for _, cpu in runs.values() for k in cpu}, key=lambda k: -runs["ours"][1].get(k, 0)
+    )
+    print(
+        f"one fit whose function sleeps {args.sleep:g} s, 1 worker, 2 CPUs; CPU seconds by process"
+    )
+    print("| process | TorchTrainer | ours |")
+    print("|---|---|---|")
+    for kind in kinds:
+        cells = [f"{runs[n][1].get(kind, 0.0):.2f}" for n in runs]
+        print(f"| {kind} | {' | '.join(cells)} |")
+    totals = {n: sum(cpu.values()) for n, (_, cpu) in runs.items()}
+    print(f"| **total CPU s** | {totals['TorchTrainer']:.2f} | {totals['ours']:.2f} |")
+    print(f"| **fit wall s** | {runs['TorchTrainer'][0]:.1f} | {runs['ours'][0]:.1f} |")
+    outside = {n: wall - args.sleep for n, (wall, _) in runs.items()}
+    print(
+        f"ours / TorchTrainer: CPU {totals['ours'] / totals['TorchTrainer']:.2f}, "
+        f"wall outside the sleep {outside['ours'] / outside['TorchTrainer']:.2f}"
+    )
+    ray.shutdown()
+
+
+if __name__ == "__main__":
+    main()
