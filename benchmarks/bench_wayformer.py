@@ -55,7 +55,7 @@ def gaps(old: torch.nn.Module, new: torch.nn.Module, batch: dict[str, torch.Tens
         pred = model(batch)
         groundtruth_loss(pred, batch["fut_xy"], batch["fut_valid"]).backward()
         grads = [p.grad for p in model.parameters()]
-        outs.append([pred.mean, pred.log_std, pred.logits, *grads])
+        outs.append([t.detach() for t in (pred.mean, pred.log_std, pred.logits)] + grads)
     return max(float((a - b).abs().max()) for a, b in zip(*outs, strict=True))
 
 

@@ -9,7 +9,7 @@ copying them. A killed training run continues in its own MLflow run when Ray res
 The driver creates every run and logs into it through an `MlflowClient` bound to the absolute
 tracking URI (Ray workers run in another cwd, so nothing may depend on MLflow's implicit
 `./mlflow.db` default or on an active-run context). Training workers do not import MLflow: they
-send what they log through `orchestration.runlog`, and the driver applies it (`Tracker.apply`).
+send what they log through `orchestration.runlog`, and the driver logs it (`Tracker.drain`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import os
 import subprocess
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +36,7 @@ from mlflow.utils.mlflow_tags import (
 from pyarrow.fs import FileSelector
 
 from orchestration.config import ConfigError, fingerprint
-from orchestration.runlog import Event, Relay, RunLog
+from orchestration.runlog import Relay, RunLog
 from scenes.shards import filesystem
 
 # MLflow 3's UI opens an experiment on the page of its kind (the tag is read by the UI; the
@@ -258,20 +258,18 @@ class Tracker:
         return self._relay.log(ref.run_id)
 
     def drain(self) -> None:
-        """Logs what workers sent through their `RunLog`s so far; returns when it is logged."""
-        if self._relay is not None:
-            with self._relay_lock:  # one taker at a time, so a caller never returns early
-                self.apply(self._relay.take())
-
-    def apply(self, events: Iterable[Event]) -> None:
-        """Logs events of `orchestration.runlog`, in order."""
-        for run_id, kind, payload in events:
-            if kind == "status":
-                self.client.update_run(run_id, status=payload)
-            elif kind == "params":
-                self.ref(run_id).log_params(payload)
-            else:
-                self.ref(run_id).log_metrics(*payload)
+        """Logs what workers sent through their `RunLog`s so far, in order; returns when it is
+        logged."""
+        if self._relay is None:
+            return
+        with self._relay_lock:  # one taker at a time, so a caller never returns early
+            for run_id, kind, payload in self._relay.take():
+                if kind == "status":
+                    self.client.update_run(run_id, status=payload)
+                elif kind == "params":
+                    self.ref(run_id).log_params(payload)
+                else:
+                    self.ref(run_id).log_metrics(*payload)
 
     def set_status(self, ref: RunRef, status: str) -> None:
         """RUNNING (e.g. a killed training run found again, which Ray resumes) or SCHEDULED (a

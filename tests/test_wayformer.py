@@ -266,7 +266,7 @@ def test_map_tokens_equal_the_plain_formula_in_value_and_gradient() -> None:
         )
     (fast, fast_grads), (plain, plain_grads) = grads
     assert torch.allclose(fast, plain, atol=1e-6, rtol=1e-6)
-    # an empty polyline is ReLU(-inf) = 0 pooled: its token is the pooled layer's bias + type
+    # an empty polyline pools to 0: its token is the pooled layer's bias plus its type's embedding
     empty = model.map_poly_proj.bias + model.map_type_embedding(batch["map_type"][0, 0])
     assert torch.allclose(fast[0, 0], empty, atol=1e-6)
     assert len(fast_grads) == len(plain_grads) == 5  # both map layers and the type embedding
