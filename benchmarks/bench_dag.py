@@ -107,7 +107,7 @@ def main() -> None:
         # a new tau per measurement: a new key, so nothing is reused
         c = load([*world, f"ensemble.actors={actors}", f"ensemble.tau={actors + 7}"])
         t0 = time.perf_counter()
-        build_targets(c.output, big, par, c.ensemble)
+        build_targets(c.output, big, par, [(2, c.ensemble)])
         ensemble_s[actors] = time.perf_counter() - t0
 
     print(

@@ -1,11 +1,16 @@
 """Stage 3, ensemble: teacher inference and aggregation fanned out with Ray Data.
 
-An actor pool streams the train shards; each actor loads the K teacher checkpoints once,
-predicts, tempers each teacher's weights with tau, mixes with w_k and reduces the K*N_T modes to
-M_T (MultiPath++ aggregation by default). Output: distillation shards = the example columns the
-student reads (and those its oversampling classifies by) plus `teacher_logits [M_T]`,
-`teacher_mean [M_T, T, 2]`, `teacher_log_std`.
-An actor holds one batch at a time, so its memory depends on batch size and K, not on the data.
+One pass over the train shards builds every missing set of distillation targets: an actor pool
+streams the shards; each actor loads the teachers once, predicts with each of them once per
+batch, and for every target set tempers the weights of its teachers (the first `size`) with tau,
+mixes with w_k and reduces their modes to M_T (MultiPath++ aggregation by default). The sets
+share the teachers' forward passes, and the pass pays Ray Data's start-up (file listing, actor
+processes, model loading) once instead of once per set.
+Output, per set: distillation shards = the example columns the student reads (and those its
+oversampling classifies by) plus `teacher_logits [M_T]`, `teacher_mean [M_T, T, 2]`,
+`teacher_log_std`, in `distill/<key>/train`.
+An actor holds one batch at a time (times the number of sets), so its memory depends on batch
+size, K and the sets, not on the data.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import ray.train
 import torch
 
 from models.aggregate import aggregate, endpoint_nms
-from models.ensemble import Ensemble
+from models.ensemble import Ensemble, mix
 from models.mixture import TrajectoryMixture
 from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
@@ -34,6 +39,8 @@ from scenes.shards import collate, filesystem, read_json, write_json
 _NOT_RESULT = ("actors", "cpus_per_actor", "gpus_per_actor", "batch_size")
 # The example columns a distillation shard carries over.
 _CARRIED = list(dict.fromkeys([*INPUT_KEYS, *TARGET_KEYS, *CLASSIFY_KEYS]))
+# The pass's partition columns: which set a row belongs to, and its split (folder names only).
+_SET, _SPLIT = "target_set", "split"
 
 
 def reduce_modes(mixture: TrajectoryMixture, num_modes: int, how: Reduction) -> TrajectoryMixture:
@@ -68,22 +75,43 @@ def load_models(paths: list[str], device: str = "cpu") -> list[Wayformer]:
 
 
 class EnsembleActor:
-    """A Ray Data actor: example batch -> the same rows plus the ensemble's M_T-mode targets."""
+    """A Ray Data actor: example batch -> the same rows once per target set, each with that
+    set's M_T-mode targets and its key (`_SET`).
 
-    def __init__(self, teachers: list[str], cfg: EnsembleConfig, threads: int) -> None:
+    Args:
+        teachers: Checkpoints of every teacher a set uses; a set of size k uses the first k.
+        sets: (key, size, ensemble settings) per target set.
+        threads: torch intra-op threads.
+    """
+
+    def __init__(
+        self, teachers: list[str], sets: list[tuple[str, int, EnsembleConfig]], threads: int
+    ) -> None:
         torch.set_num_threads(threads)
-        self.device = "cuda" if cfg.gpus_per_actor > 0 and torch.cuda.is_available() else "cpu"
-        self.ensemble = Ensemble(load_models(teachers, self.device), cfg.tau, cfg.weights or None)
-        self.cfg = cfg
+        gpu = any(e.gpus_per_actor > 0 for _, _, e in sets) and torch.cuda.is_available()
+        self.device = "cuda" if gpu else "cpu"
+        # the members' forward (stacked on a GPU); each set tempers and mixes its own
+        self.teachers = Ensemble(load_models(teachers, self.device))
+        self.sets = sets
 
     @torch.no_grad()
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         inputs = {k: v.to(self.device) for k, v in collate(batch).items() if k in INPUT_KEYS}
-        c = self.cfg
-        mix = reduce_modes(self.ensemble(inputs), c.num_modes, c.reduction())
-        for key, value in zip(TEACHER_KEYS, (mix.logits, mix.mean, mix.log_std), strict=True):
-            batch[key] = value.float().cpu().numpy()
-        return batch
+        outputs = self.teachers.member_outputs(inputs)
+        members = list(self.teachers.members)
+        rows = len(next(iter(batch.values())))
+        parts = []
+        for key, size, e in self.sets:
+            mixture = mix(members[:size], outputs[:size], e.tau, e.weights or None)
+            reduced = reduce_modes(mixture, e.num_modes, e.reduction())
+            part = dict(batch)
+            values = (reduced.logits, reduced.mean, reduced.log_std)
+            for name, value in zip(TEACHER_KEYS, values, strict=True):
+                part[name] = value.float().cpu().numpy()
+            part[_SET] = np.full(rows, key)
+            part[_SPLIT] = np.full(rows, "train")
+            parts.append(part)
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def ensemble_key(e: EnsembleConfig, teachers: list[Trained]) -> str:
@@ -94,38 +122,59 @@ def ensemble_key(e: EnsembleConfig, teachers: list[Trained]) -> str:
 
 
 def build_targets(
-    output: str, manifest: dict[str, Any], teachers: list[Trained], e: EnsembleConfig
-) -> dict[str, Any]:
-    """Writes (or reuses) the distillation shards of the train split for ensemble settings `e`.
+    output: str,
+    manifest: dict[str, Any],
+    teachers: list[Trained],
+    sets: list[tuple[int, EnsembleConfig]],
+) -> list[dict[str, Any]]:
+    """Writes (or reuses) the distillation shards of the train split of every target set, in
+    one Ray Data pass for all the sets not built yet.
+
+    Args:
+        output: The run's output folder or URI.
+        manifest: The prepare manifest.
+        teachers: The trained teachers, in order.
+        sets: (size, ensemble settings) per set: targets from the first `size` teachers. The
+            pass runs with the first missing set's actors, CPUs, GPUs and batch size.
 
     Returns:
-        Its manifest: `key`, `folder` (Parquet files), `rows`, `teachers`, `reused`.
+        Per set, in order, its manifest: `key`, `folder` (Parquet files), `rows`, `teachers`,
+        `ensemble`, `reused`.
     """
-    key = ensemble_key(e, teachers)
-    folder = f"{output.rstrip('/')}/distill/{key}"
-    done = read_json(f"{folder}/manifest.json")
-    if done is not None:
-        return {**done, "reused": True}
-    fs, path = filesystem(folder)
-    fs.create_dir(path, recursive=True)
-    fs.delete_dir_contents(path)  # a killed earlier attempt left no manifest: start over
-    ds = map_split(
-        manifest["splits"]["train"],
-        _CARRIED,
-        EnsembleActor,
-        {"teachers": [t.checkpoint for t in teachers], "cfg": e},
-        actors=e.actors,
-        cpus_per_actor=e.cpus_per_actor,
-        gpus_per_actor=e.gpus_per_actor,
-        batch_size=e.batch_size,
-    )
-    ds.write_parquet(f"{folder}/train")
-    out = {
-        "key": key,
-        "folder": f"{folder}/train",
-        "rows": manifest["splits"]["train"]["examples"],
-        "teachers": [t.key for t in teachers],
-        "ensemble": asdict(e),
-    }
-    write_json(out, f"{folder}/manifest.json")
-    return {**out, "reused": False}
+    root = f"{output.rstrip('/')}/distill"
+    keys = [ensemble_key(e, teachers[:size]) for size, e in sets]
+    done = {k: read_json(f"{root}/{k}/manifest.json") for k in dict.fromkeys(keys)}
+    todo = {k: s for k, s in zip(keys, sets, strict=True) if done[k] is None}
+    if todo:
+        for key in todo:  # a killed earlier attempt left no manifest: start that set over
+            fs, path = filesystem(f"{root}/{key}")
+            fs.create_dir(path, recursive=True)
+            fs.delete_dir_contents(path)
+        run = next(iter(todo.values()))[1]
+        size = max(n for n, _ in todo.values())
+        ds = map_split(
+            manifest["splits"]["train"],
+            _CARRIED,
+            EnsembleActor,
+            {
+                "teachers": [t.checkpoint for t in teachers[:size]],
+                "sets": [(k, n, e) for k, (n, e) in todo.items()],
+            },
+            actors=run.actors,
+            cpus_per_actor=run.cpus_per_actor,
+            gpus_per_actor=run.gpus_per_actor,
+            batch_size=run.batch_size,
+        )
+        # Partitioned by set and split, without "name=" in the folder names: every set's rows
+        # land in distill/<key>/train, beside (not among) its manifest.json.
+        ds.write_parquet(root, partition_cols=[_SET, _SPLIT], partitioning_flavor=None)
+        for key, (n, e) in todo.items():
+            done[key] = {
+                "key": key,
+                "folder": f"{root}/{key}/train",
+                "rows": manifest["splits"]["train"]["examples"],
+                "teachers": [t.key for t in teachers[:n]],
+                "ensemble": asdict(e),
+            }
+            write_json(done[key], f"{root}/{key}/manifest.json")
+    return [{**done[k], "reused": k not in todo} for k in keys]

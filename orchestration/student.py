@@ -1,8 +1,8 @@
 """Stage 4, students: Ray Train on the distillation shards (read straight from storage, as the
 teachers read theirs), with L = L_DistillNLL + w_gt * L_gt in each plan's form.
 
-The targets of every plan (its teachers and ensemble settings) are built first (stage 3), one
-Ray Data pass per distinct key, then all students train, one queue per slot."""
+The targets of every plan (its teachers and ensemble settings) are built first (stage 3), in one
+Ray Data pass for every distinct key, then all students train, one queue per slot."""
 
 from __future__ import annotations
 
@@ -70,22 +70,22 @@ def _launch(
 def build_all(
     cfg: Config, manifest: dict[str, Any], teachers: list[Trained], plans: list[StudentPlan]
 ) -> dict[str, dict[str, Any]]:
-    """Builds (or reuses) every plan's distillation targets, one Ray Data pass per distinct key.
+    """Builds (or reuses) every plan's distillation targets: one Ray Data pass for all the
+    distinct sets not built yet.
 
     Returns:
         Student name -> its targets' manifest.
     """
-    built: dict[str, dict[str, Any]] = {}
-    out = {}
-    for plan in plans:
-        members = teachers[: plan.size]
-        key = ensemble_key(plan.ensemble, members)
-        if key not in built:
+    keys = [ensemble_key(plan.ensemble, teachers[: plan.size]) for plan in plans]
+    sets = {}
+    for key, plan in zip(keys, plans, strict=True):
+        if key not in sets:
             e = plan.ensemble
             print(f"  targets {key}: K={plan.size}, tau={e.tau:g}, M_T={e.num_modes}", flush=True)
-            built[key] = build_targets(cfg.output, manifest, members, e)
-        out[plan.name] = built[key]
-    return out
+            sets[key] = (plan.size, e)
+    built = build_targets(cfg.output, manifest, teachers, list(sets.values()))
+    by_key = dict(zip(sets, built, strict=True))
+    return {plan.name: by_key[key] for key, plan in zip(keys, plans, strict=True)}
 
 
 def train_students(

@@ -5,6 +5,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import mlflow.pytorch
@@ -15,15 +16,17 @@ import torch
 from mlflow.tracking import MlflowClient
 from ray.util.state import list_actors
 
+from models.ensemble import Ensemble
 from models.wayformer import INPUT_KEYS
 from orchestration import checkpoints
 from orchestration.config import load
+from orchestration.ensemble import load_models, reduce_modes
 from orchestration.prepare import prepare
 from orchestration.run import data_dir, run
 from orchestration.teachers import train_teachers
 from orchestration.tracking import EXPERIMENT_KIND, Tracker
 from orchestration.training import TEACHER_KEYS
-from scenes.shards import collate, read_shard
+from scenes.shards import collate, list_shards, read_shard
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("local_ray")]
 REPO = Path(__file__).resolve().parents[1]
@@ -80,6 +83,19 @@ def test_every_stage_leaves_its_output(tiny_study):
     assert logits.shape == (main["rows"], cfg.ensemble.num_modes)
     assert set(TEACHER_KEYS) <= set(table.column_names)
     assert "fut_heading" in table.column_names  # what the students' oversampling classifies by
+    # one Ray Data pass built the three sets: each set's rows hold its own ensemble's targets,
+    # as the ensemble of its teachers computes them in this process
+    for t in {t["key"]: t for t in targets.values()}.values():
+        rows = read_shard(list_shards(t["folder"])[0])
+        assert len(rows["teacher_logits"]) > 0
+        e = replace(cfg.ensemble, **{k: t["ensemble"][k] for k in ("tau", "num_modes", "weights")})
+        members = [m for m in done["teachers"] if m.key in t["teachers"]]
+        teachers = Ensemble(load_models([m.checkpoint for m in members]), e.tau, e.weights or None)
+        with torch.no_grad():
+            inputs = {k: v for k, v in collate(rows).items() if k in INPUT_KEYS}
+            want = reduce_modes(teachers(inputs), e.num_modes, e.reduction())
+        for key, value in zip(TEACHER_KEYS, (want.logits, want.mean, want.log_std), strict=True):
+            np.testing.assert_allclose(rows[key], value.numpy(), atol=1e-4, err_msg=key)
     # 5. evaluate: finite metrics for every model and reading, rel-FLOPs
     res = done["results"]
     trained = {"teacher#0", "teacher#1", "baseline#0", "baseline#1", *STUDENTS}
