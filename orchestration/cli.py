@@ -23,6 +23,29 @@ def _usage(prog: str, doc: str) -> str:
     )
 
 
+def _load_or_exit(args: list[str], config_name: str) -> Config:
+    try:
+        return load(args, config_name)
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+def exit_on_bad_config(name: str, config_name: str = "config") -> None:
+    """In a job module run as a program (`name == "__main__"`), exits 2 with the one-line
+    error of a bad key or value before that module imports torch, Ray and MLflow (10 s of
+    imports on 2 cores); elsewhere, and with a good config, it does nothing. `main` parses the
+    same arguments again once the imports are done.
+
+    Args:
+        name: The calling module's `__name__`.
+        config_name: The job's config, as given to `main`.
+    """
+    args = sys.argv[1:]
+    if name == "__main__" and not any(a in ("-h", "--help") for a in args):
+        _load_or_exit(args, config_name)
+
+
 def main(
     job: Callable[[Config], None],
     prog: str,
@@ -35,11 +58,7 @@ def main(
     if any(a in ("-h", "--help") for a in args):
         print(_usage(prog, doc))
         return
-    try:
-        cfg = load(args, config_name)
-    except ConfigError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        sys.exit(2)
+    cfg = _load_or_exit(args, config_name)
     try:
         job(cfg)
     except ConfigError as err:  # found against the data, e.g. an eval.split not prepared

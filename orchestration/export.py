@@ -25,6 +25,11 @@ tables in the parent run's `export/` artifacts.
 
 from __future__ import annotations
 
+from orchestration.cli import exit_on_bad_config, main
+
+# Run as a job, a bad key or value exits (code 2) here, before the imports below (10 s).
+exit_on_bad_config(__name__, "export")
+
 import csv
 import math
 import re
@@ -44,7 +49,6 @@ from metrics.displacement import min_ade
 from models.mixture import TrajectoryMixture
 from models.wayformer import INPUT_KEYS
 from orchestration import latency
-from orchestration.cli import main
 from orchestration.config import Config, ConfigError, ExportConfig
 from orchestration.ensemble import load_models, reduce_modes
 from orchestration.run import data_dir, pipeline_name, results_dir

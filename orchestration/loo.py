@@ -12,6 +12,11 @@ held-out scenes.
 
 from __future__ import annotations
 
+from orchestration.cli import exit_on_bad_config, main
+
+# Run as a job, a bad key or value exits (code 2) here, before the imports below (10 s).
+exit_on_bad_config(__name__)
+
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -20,7 +25,6 @@ from typing import Any
 import numpy as np
 
 from orchestration import report
-from orchestration.cli import main
 from orchestration.config import Config, ConfigError, fingerprint, to_dict
 from orchestration.run import run
 from orchestration.tracking import Tracker, resolve_uri

@@ -12,6 +12,11 @@ same data config (and, for real data, the same input files) is a no-op.
 
 from __future__ import annotations
 
+from orchestration.cli import exit_on_bad_config, main
+
+# Run as a job, a bad key or value exits (code 2) here, before the imports below (10 s).
+exit_on_bad_config(__name__, "prepare")
+
 import time
 from dataclasses import asdict
 from typing import Any
@@ -19,7 +24,6 @@ from typing import Any
 from tqdm import tqdm
 
 from orchestration import cluster, prepare_ray
-from orchestration.cli import main
 from orchestration.config import Config, data_fingerprint, prepared_settings
 from scenes import stats, synthetic
 from scenes.shards import ShardWriter, filesystem, iter_batches, read_json, write_json

@@ -9,7 +9,7 @@ nothing completed and `K=24` after `K=20` trains 4 teachers:
   2. teachers  K Wayformers in parallel, Ray Train (the student-sized GT-only baselines fill
                the last round's free slots, else train beside the students)
   3. ensemble  tempered, weighted, aggregated teacher mixtures -> distillation shards, Ray Data
-               (one pass per distinct target set of the students below)
+               (one pass for every target set of the students below)
   4. students  L_DistillNLL + w_gt L_gt on the distillation shards, Ray Train: the main students
                (`distill.from_sizes` x `scaling.seeds`) and the ablation students
   5. evaluate  every model and ensemble reading (orchestration/study.py) on `eval.split`, Ray
@@ -17,6 +17,11 @@ nothing completed and `K=24` after `K=20` trains 4 teachers:
 """
 
 from __future__ import annotations
+
+from orchestration.cli import exit_on_bad_config, main
+
+# Run as a job, a bad key or value exits (code 2) here, before the imports below (10 s).
+exit_on_bad_config(__name__)
 
 import json
 import tempfile
@@ -28,7 +33,6 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from orchestration import cluster, qualitative, report
-from orchestration.cli import main
 from orchestration.config import Config, ConfigError, data_fingerprint, fingerprint, to_dict
 from orchestration.evaluate import check_split, evaluate
 from orchestration.physics import fit_physics

@@ -150,3 +150,21 @@ def test_cli_exits_2_with_one_line_before_any_work(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "data.num_scenes" in lines[0]
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("job", ["run", "loo", "export", "prepare"])
+def test_a_job_refuses_a_bad_key_before_it_imports_torch_ray_or_mlflow(job):
+    # those imports take ~10 s here: a typo is answered in a second
+    code = (
+        "import runpy, sys\n"
+        f"sys.argv = ['{job}', 'no_such_key=1']\n"
+        "try:\n"
+        f"    runpy.run_module('orchestration.{job}', run_name='__main__')\n"
+        "except SystemExit as exit:\n"
+        "    heavy = [m for m in ('torch', 'ray', 'mlflow') if m in sys.modules]\n"
+        "    print(exit.code, heavy)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.stdout.split() == ["2", "[]"], proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no_such_key" in lines[0], proc.stderr
