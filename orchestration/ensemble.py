@@ -165,6 +165,9 @@ def build_targets(
             gpus_per_actor=run.gpus_per_actor,
             batch_size=run.batch_size,
         )
+        # Blocks leave in input order, so every run writes the same rows to the same file
+        # names: the students, which read the files in name order, are reproducible.
+        ds.context.execution_options.preserve_order = True
         # Partitioned by set and split, without "name=" in the folder names: every set's rows
         # land in distill/<key>/train, beside (not among) its manifest.json.
         ds.write_parquet(root, partition_cols=[_SET, _SPLIT], partitioning_flavor=None)

@@ -84,9 +84,15 @@ def test_every_stage_leaves_its_output(tiny_study):
     assert set(TEACHER_KEYS) <= set(table.column_names)
     assert "fut_heading" in table.column_names  # what the students' oversampling classifies by
     # one Ray Data pass built the three sets: each set's rows hold its own ensemble's targets,
-    # as the ensemble of its teachers computes them in this process
+    # as the ensemble of its teachers computes them in this process, and its files in name
+    # order hold the train split's rows in their order (so the students are reproducible)
+    train = sorted(manifest.parent.glob("train/shard-*.parquet"))
+    order = np.concatenate([read_shard(str(p), ["hist_xy"])["hist_xy"] for p in train])
     for t in {t["key"]: t for t in targets.values()}.values():
-        rows = read_shard(list_shards(t["folder"])[0])
+        files = list_shards(t["folder"])
+        got = np.concatenate([read_shard(f, ["hist_xy"])["hist_xy"] for f in files])
+        np.testing.assert_array_equal(got, order)
+        rows = read_shard(files[0])
         assert len(rows["teacher_logits"]) > 0
         e = replace(cfg.ensemble, **{k: t["ensemble"][k] for k in ("tau", "num_modes", "weights")})
         members = [m for m in done["teachers"] if m.key in t["teachers"]]
