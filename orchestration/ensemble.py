@@ -81,15 +81,19 @@ class EnsembleActor:
     Args:
         teachers: Checkpoints of every teacher a set uses; a set of size k uses the first k.
         sets: (key, size, ensemble settings) per target set.
+        gpu: Run on CUDA where there is one.
         threads: torch intra-op threads.
     """
 
     def __init__(
-        self, teachers: list[str], sets: list[tuple[str, int, EnsembleConfig]], threads: int
+        self,
+        teachers: list[str],
+        sets: list[tuple[str, int, EnsembleConfig]],
+        gpu: bool,
+        threads: int,
     ) -> None:
         torch.set_num_threads(threads)
-        gpu = any(e.gpus_per_actor > 0 for _, _, e in sets) and torch.cuda.is_available()
-        self.device = "cuda" if gpu else "cpu"
+        self.device = "cuda" if gpu and torch.cuda.is_available() else "cpu"
         # the members' forward (stacked on a GPU); each set tempers and mixes its own
         self.teachers = Ensemble(load_models(teachers, self.device))
         self.sets = sets
@@ -134,17 +138,21 @@ def build_targets(
         output: The run's output folder or URI.
         manifest: The prepare manifest.
         teachers: The trained teachers, in order.
-        sets: (size, ensemble settings) per set: targets from the first `size` teachers. The
-            pass runs with the first missing set's actors, CPUs, GPUs and batch size.
+        sets: (size, ensemble settings) per set: targets from the first `size` teachers; equal
+            sets are built once. The pass runs with the first missing set's actors, CPUs,
+            GPUs and batch size.
 
     Returns:
-        Per set, in order, its manifest: `key`, `folder` (Parquet files), `rows`, `teachers`,
-        `ensemble`, `reused`.
+        Per set, in order, its manifest (one dict shared by equal sets): `key`, `folder`
+        (Parquet files), `rows`, `teachers`, `ensemble`, `reused`.
     """
     root = f"{output.rstrip('/')}/distill"
     keys = [ensemble_key(e, teachers[:size]) for size, e in sets]
-    done = {k: read_json(f"{root}/{k}/manifest.json") for k in dict.fromkeys(keys)}
-    todo = {k: s for k, s in zip(keys, sets, strict=True) if done[k] is None}
+    distinct = dict(zip(keys, sets, strict=True))  # the first of equal sets
+    for key, (size, e) in distinct.items():
+        print(f"  targets {key}: K={size}, tau={e.tau:g}, M_T={e.num_modes}", flush=True)
+    done = {k: read_json(f"{root}/{k}/manifest.json") for k in distinct}
+    todo = {k: s for k, s in distinct.items() if done[k] is None}
     if todo:
         for key in todo:  # a killed earlier attempt left no manifest: start that set over
             fs, path = filesystem(f"{root}/{key}")
@@ -159,6 +167,7 @@ def build_targets(
             {
                 "teachers": [t.checkpoint for t in teachers[:size]],
                 "sets": [(k, n, e) for k, (n, e) in todo.items()],
+                "gpu": run.gpus_per_actor > 0,
             },
             actors=run.actors,
             cpus_per_actor=run.cpus_per_actor,
@@ -180,4 +189,5 @@ def build_targets(
                 "ensemble": asdict(e),
             }
             write_json(done[key], f"{root}/{key}/manifest.json")
-    return [{**done[k], "reused": k not in todo} for k in keys]
+    out = {k: {**m, "reused": k not in todo} for k, m in done.items()}
+    return [out[k] for k in keys]

@@ -12,7 +12,7 @@ from typing import Any
 
 from losses.distill import DistillConfig as LossConfig
 from orchestration.config import Config
-from orchestration.ensemble import build_targets, ensemble_key
+from orchestration.ensemble import build_targets
 from orchestration.oversampling import oversampled
 from orchestration.study import StudentPlan
 from orchestration.teachers import gt_job, train_key
@@ -76,16 +76,9 @@ def build_all(
     Returns:
         Student name -> its targets' manifest.
     """
-    keys = [ensemble_key(plan.ensemble, teachers[: plan.size]) for plan in plans]
-    sets = {}
-    for key, plan in zip(keys, plans, strict=True):
-        if key not in sets:
-            e = plan.ensemble
-            print(f"  targets {key}: K={plan.size}, tau={e.tau:g}, M_T={e.num_modes}", flush=True)
-            sets[key] = (plan.size, e)
-    built = build_targets(cfg.output, manifest, teachers, list(sets.values()))
-    by_key = dict(zip(sets, built, strict=True))
-    return {plan.name: by_key[key] for key, plan in zip(keys, plans, strict=True)}
+    sets = [(plan.size, plan.ensemble) for plan in plans]
+    built = build_targets(cfg.output, manifest, teachers, sets)
+    return {plan.name: targets for plan, targets in zip(plans, built, strict=True)}
 
 
 def train_students(
