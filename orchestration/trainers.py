@@ -210,7 +210,9 @@ def _open(launch: Launch, output: str, tracker: Tracker) -> Trained | _Pending:
             ref.log_params({"checkpoint": record["checkpoint"]})
             tracker.finish(ref)
         _log_model(tracker, ref, launch, record["checkpoint"])
-        return Trained(**{**record, "run_id": ref.run_id, "reused": True})
+        # under this launch's name: the same model may have been trained under another (a tau
+        # ablation's student is the main student of a run at that tau)
+        return Trained(**{**record, "name": launch.name, "run_id": ref.run_id, "reused": True})
     job = launch.job
     size = sum(p.numel() for p in Wayformer(job.model, job.sizes, job.stats).parameters())
     return _Pending(launch, ref, float(size) * job.train_rows * job.epochs)

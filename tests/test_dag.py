@@ -243,6 +243,15 @@ def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(tiny_study, mlfl
     assert again["run_id"] == done["run_id"] and count() == runs  # the same parent, no new run
     assert [t.run_id for t in again["teachers"]] == [t.run_id for t in done["teachers"]]
 
+    # the study's tau-4 student is the main student of a run at tau 4: reused, under the name
+    # this run gives it (its figure and MLflow runs look it up by that name)
+    at4 = run(load([*tiny_study.base, "ensemble.tau=4"]))
+    (student,) = at4["students"]
+    ablation = next(s for s in done["students"] if s.name == "student-tau=4#0")
+    assert student.reused and student.name == "student-K=2#0" and student.key == ablation.key
+    scored = at4["results"]["student-K=2#0"]["minADE"]
+    assert scored == pytest.approx(done["results"]["student-tau=4#0"]["minADE"])
+
     # a heterogeneous K=3: the two tiny 8-mode teachers again, and a hybrid one of 2 heads of 4
     # modes over one encoder; without the study: one student, one baseline
     more = run(load([*tiny_study.base, "K=3", "teachers=[tiny:8*2,tiny:4x2]"]))
