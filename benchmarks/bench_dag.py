@@ -45,7 +45,7 @@ def _launches(cfg, manifest, seeds, tag):
         Launch(
             f"teacher-{s}",
             train_key(cfg, "teacher", manifest["fingerprint"], cfg.model, s) + tag,
-            gt_job(cfg, manifest, cfg.model, s),
+            gt_job(cfg, manifest, cfg.model, s, "teacher"),
             "teacher",
             {"seed": s},
         )

@@ -123,7 +123,9 @@ def data_fingerprint(data: DataConfig) -> str:
 class TrainConfig:
     """Training of every model (teachers, student, baseline): AdamW, linear decay to 0."""
 
-    epochs: int = 3
+    epochs: int = 4  # teachers
+    student_epochs: int = 3  # the student and its GT-only baseline (0: `epochs`): a smaller
+    # model learns faster, and the teachers' extra epoch is what makes them worth distilling
     batch_size: int = 64
     lr: float = 4e-3  # chosen on val by a learning-curve sweep (README); the paper's 2e-4 is
     # for 1M steps at batch 256
@@ -141,6 +143,10 @@ class TrainConfig:
     max_parallel: int = 0  # models training at once; 0: as many as the cluster fits
     inject_failure_epoch: int = -1  # tests of fault tolerance: the last teacher's worker dies
     # once here (with one slot, after the others trained in the same worker group)
+
+    def epochs_of(self, role: str) -> int:
+        """Epochs of a `teacher`, or of a `student` or `baseline` (`student_epochs`, if set)."""
+        return self.epochs if role == "teacher" else self.student_epochs or self.epochs
 
 
 @dataclass(frozen=True)
@@ -160,7 +166,8 @@ class Reduction:
 class EnsembleConfig:
     """Stage 3: tempered, weighted teacher mixture aggregated to M_T modes (Ray Data)."""
 
-    tau: float = 8.0  # pi ∝ pi^(1/tau) per teacher (paper default for distillation)
+    tau: float = 2.0  # pi ∝ pi^(1/tau) per teacher; the paper's 8 (for K=28 teachers of 64
+    # modes) gave worse students here than 1 or 2 on val, on the study and the default run (README)
     weights: list[float] = field(default_factory=list)  # w_k; empty: uniform
     num_modes: int = 6  # M_T
     method: str = "aggregate"  # aggregate (MultiPath++), endpoint_nms, top
@@ -384,7 +391,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {
         "data": {"num_scenes": 40, "max_agents": 8, "max_polylines": 32},
         "defaults": [{"override /model": "tiny"}, {"override /student": "tiny"}],
-        "train": {"epochs": 1, "batch_size": 32, "val_examples": 64},
+        "train": {"epochs": 1, "student_epochs": 0, "batch_size": 32, "val_examples": 64},
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
     },
@@ -395,7 +402,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
     "study": {
         "K": 8,
         "data": {"num_scenes": 1000, "val_fraction": 0.2},
-        "train": {"epochs": 6},
+        "train": {"epochs": 6, "student_epochs": 0},
         "distill": {"from_sizes": [1, 4, 8]},
         "scaling": {
             "sizes": [1, 2, 4, 8],
@@ -424,7 +431,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "data": {"root": "${samples:eth_ucy}"},
         "model": {"num_modes": 20},
         "student": {"num_modes": 20},
-        "train": {"epochs": 2},
+        "train": {"epochs": 2, "student_epochs": 0},
         "ensemble": {"num_modes": 20, "threshold": 0.5},
         "eval": {"best_of": 20},
         "distill": {"from_sizes": [1, 4]},
@@ -534,6 +541,7 @@ def _check_pipeline(cfg: Config) -> None:
     )
     for key in ("epochs", "batch_size", "val_examples", "num_workers", "torch_threads"):
         _check(getattr(t, key) >= 1, f"train.{key}", f"must be >= 1, got {getattr(t, key)}")
+    _check(t.student_epochs >= 0, "train.student_epochs", f"must be >= 0, got {t.student_epochs}")
     _check(t.lr > 0, "train.lr", f"must be > 0, got {t.lr}")
     _check(t.warmup_steps >= 0, "train.warmup_steps", f"must be >= 0, got {t.warmup_steps}")
     _check(t.weight_decay >= 0, "train.weight_decay", f"must be >= 0, got {t.weight_decay}")

@@ -37,7 +37,7 @@ def _launch(
     loss = LossConfig(form=d.form, w_var=d.w_var, num_samples=d.num_samples, w_gt=d.w_gt)
     folder = targets["folder"]
     job = replace(
-        gt_job(cfg, manifest, plan.model, plan.seed),
+        gt_job(cfg, manifest, plan.model, plan.seed, "student"),
         kind="distill",
         train_paths=list_shards(folder),
         train_rows=targets["rows"],

@@ -37,6 +37,9 @@ def train_key(
     tiny preset), since they run at the same time under names built from the key.
     """
     train = {k: v for k, v in asdict(cfg.train).items() if k not in _NOT_LEARNING}
+    # the epochs this role trains: a model keeps its key whichever field set them
+    train["epochs"] = cfg.train.epochs_of(role)
+    del train["student_epochs"]
     # bootstrap changes only multi-head models, and only when off: other keys stay as they were
     if model.ensemble_heads == 1 or train["bootstrap"]:
         del train["bootstrap"]
@@ -70,8 +73,11 @@ def data_stats(manifest: dict[str, Any]) -> DataStats:
     return DataStats.from_dict(manifest["stats"])
 
 
-def gt_job(cfg: Config, manifest: dict[str, Any], model: WayformerConfig, seed: int) -> TrainJob:
-    """A ground-truth training job on the prepared example shards."""
+def gt_job(
+    cfg: Config, manifest: dict[str, Any], model: WayformerConfig, seed: int, role: str
+) -> TrainJob:
+    """A ground-truth training job on the prepared example shards, as long as `role`'s
+    (`teacher`, `student` or `baseline`) epochs."""
     t = cfg.train
     return TrainJob(
         kind="gt",
@@ -79,7 +85,7 @@ def gt_job(cfg: Config, manifest: dict[str, Any], model: WayformerConfig, seed: 
         sizes=cfg.data.sizes(),
         stats=data_stats(manifest),
         seed=seed,
-        epochs=t.epochs,
+        epochs=t.epochs_of(role),
         batch_size=t.batch_size,
         lr=t.lr,
         warmup_steps=t.warmup_steps,
@@ -105,7 +111,8 @@ def baseline_launches(cfg: Config, manifest: dict[str, Any]) -> list[Launch]:
     for r in range(cfg.scaling.seeds):
         seed = cfg.seed + r
         key = train_key(cfg, "baseline", manifest["fingerprint"], cfg.student, seed)
-        job, params = oversampled(cfg, gt_job(cfg, manifest, cfg.student, seed), "examples")
+        job = gt_job(cfg, manifest, cfg.student, seed, "baseline")
+        job, params = oversampled(cfg, job, "examples")
         out.append(Launch(f"baseline#{r}", key, job, "baseline", {"seed": seed}, params))
     return out
 
@@ -124,7 +131,7 @@ def train_teachers(
     members = zip(cfg.teacher_seeds(), cfg.teacher_models(), strict=True)
     for i, (seed, model) in enumerate(members):
         key = train_key(cfg, "teacher", data_key, model, seed)
-        job, params = oversampled(cfg, gt_job(cfg, manifest, model, seed), "examples")
+        job, params = oversampled(cfg, gt_job(cfg, manifest, model, seed, "teacher"), "examples")
         if i == cfg.K - 1 and cfg.train.inject_failure_epoch >= 0:
             job.fail_marker, job.fail_epoch = (
                 failure_marker(cfg.output, key),

@@ -77,6 +77,26 @@ def test_heads_and_bootstrap_enter_a_models_key_only_where_they_change_it():
     assert key("model.ensemble_heads=4", "train.bootstrap=false") not in (single, multi)
 
 
+def test_students_train_their_own_epochs_and_a_model_keeps_its_key_whichever_field_sets_them():
+    cfg = load([])
+    roles = ("teacher", "student", "baseline")
+    assert [cfg.train.epochs_of(r) for r in roles] == [cfg.train.epochs, 3, 3]
+    assert cfg.train.epochs > 3  # the default run gives its teachers the longer schedule
+    assert [load(["train.student_epochs=0"]).train.epochs_of(r) for r in roles] == [4, 4, 4]
+    for preset in ("tiny", "study", "study_eth_ucy"):  # one schedule for every model there
+        t = load([f"preset={preset}"]).train
+        assert t.epochs_of("student") == t.epochs_of("teacher") == t.epochs
+
+    def key(role: str, *overrides: str) -> str:
+        c = load(list(overrides))
+        return train_key(c, role, "data", c.student, 0)
+
+    # a 3-epoch baseline is the same model whether it got its epochs from `epochs` or not
+    assert key("baseline") == key("baseline", "train.epochs=3", "train.student_epochs=0")
+    assert key("baseline") != key("baseline", "train.student_epochs=4")
+    assert key("teacher") == key("teacher", "train.student_epochs=5")  # not a teacher's
+
+
 @pytest.mark.parametrize("name", list(PRESETS))
 def test_every_model_preset_is_valid(name):
     assert load([f"model={name}", f"student={name}"]).model == PRESETS[name]
@@ -127,6 +147,7 @@ def test_every_model_preset_is_valid(name):
         ("ensemble.refine=soft", "ensemble.refine"),
         ("ensemble.variance=both", "ensemble.variance"),
         ("train.warmup_steps=-1", "train.warmup_steps"),
+        ("train.student_epochs=-1", "train.student_epochs"),
         ("eval.best_of=-1", "eval.best_of"),
         ("eval.split=a/b", "eval.split"),
     ],

@@ -41,7 +41,7 @@ def test_study_plan_covers_every_sweep():
             "scaling.seeds=2",
             "scaling.subsets=3",
             "distill.from_sizes=[1,8]",
-            "scaling.taus=[1,8,16]",
+            "scaling.taus=[1,2,16]",
             "scaling.w_vars=[0,0.5]",
             "scaling.mappings=[6/6,6/6/1:1,16/6,16/16/1:1]",
             "scaling.thresholds=[1,3]",
@@ -55,7 +55,7 @@ def test_study_plan_covers_every_sweep():
         "student-K=1#0", "student-K=1#1", "student-K=8#0", "student-K=8#1"
     }  # fmt: skip
     assert plans["student-K=1#1"].seed == cfg.seed + 1 and plans["student-K=1#1"].size == 1
-    # tau=8 is the main student; 6/6 learned is the main student too
+    # tau=2 (ensemble.tau) is the main student; 6/6 learned is the main student too
     assert {n for n in plans if "tau" in n} == {"student-tau=1#0", "student-tau=16#0"}
     assert plans["student-tau=16#0"].ensemble.tau == 16 and plans["student-tau=16#0"].size == 8
     assert plans["student-wvar=0#0"].distill.form == "sampled"
