@@ -132,15 +132,16 @@ def build_targets(
     sets: list[tuple[int, EnsembleConfig]],
 ) -> list[dict[str, Any]]:
     """Writes (or reuses) the distillation shards of the train split of every target set, in
-    one Ray Data pass for all the sets not built yet.
+    one Ray Data pass for all the sets not built yet that share an M_T (so one pass, unless a
+    study's mapping ablation asks for other M_T).
 
     Args:
         output: The run's output folder or URI.
         manifest: The prepare manifest.
         teachers: The trained teachers, in order.
         sets: (size, ensemble settings) per set: targets from the first `size` teachers; equal
-            sets are built once. The pass runs with the first missing set's actors, CPUs,
-            GPUs and batch size.
+            sets are built once. Each pass runs with its first set's actors, CPUs, GPUs and
+            batch size.
 
     Returns:
         Per set, in order, its manifest (one dict shared by equal sets): `key`, `folder`
@@ -153,34 +154,17 @@ def build_targets(
         print(f"  targets {key}: K={size}, tau={e.tau:g}, M_T={e.num_modes}", flush=True)
     done = {k: read_json(f"{root}/{k}/manifest.json") for k in distinct}
     todo = {k: s for k, s in distinct.items() if done[k] is None}
-    if todo:
-        for key in todo:  # a killed earlier attempt left no manifest: start that set over
-            fs, path = filesystem(f"{root}/{key}")
-            fs.create_dir(path, recursive=True)
-            fs.delete_dir_contents(path)
-        run = next(iter(todo.values()))[1]
-        size = max(n for n, _ in todo.values())
-        ds = map_split(
-            manifest["splits"]["train"],
-            _CARRIED,
-            EnsembleActor,
-            {
-                "teachers": [t.checkpoint for t in teachers[:size]],
-                "sets": [(k, n, e) for k, (n, e) in todo.items()],
-                "gpu": run.gpus_per_actor > 0,
-            },
-            actors=run.actors,
-            cpus_per_actor=run.cpus_per_actor,
-            gpus_per_actor=run.gpus_per_actor,
-            batch_size=run.batch_size,
-        )
-        # Blocks leave in input order, so every run writes the same rows to the same file
-        # names: the students, which read the files in name order, are reproducible.
-        ds.context.execution_options.preserve_order = True
-        # Partitioned by set and split, without "name=" in the folder names: every set's rows
-        # land in distill/<key>/train, beside (not among) its manifest.json.
-        ds.write_parquet(root, partition_cols=[_SET, _SPLIT], partitioning_flavor=None)
-        for key, (n, e) in todo.items():
+    for key in todo:  # a killed earlier attempt left no manifest: start that set over
+        fs, path = filesystem(f"{root}/{key}")
+        fs.create_dir(path, recursive=True)
+        fs.delete_dir_contents(path)
+    # One pass per M_T: a batch stacks the sets' rows, and its target columns need one shape.
+    by_modes: dict[int, dict[str, tuple[int, EnsembleConfig]]] = {}
+    for key, (n, e) in todo.items():
+        by_modes.setdefault(e.num_modes, {})[key] = (n, e)
+    for group in by_modes.values():
+        _write_targets(root, manifest, teachers, group)
+        for key, (n, e) in group.items():
             done[key] = {
                 "key": key,
                 "folder": f"{root}/{key}/train",
@@ -191,3 +175,36 @@ def build_targets(
             write_json(done[key], f"{root}/{key}/manifest.json")
     out = {k: {**m, "reused": k not in todo} for k, m in done.items()}
     return [out[k] for k in keys]
+
+
+def _write_targets(
+    root: str,
+    manifest: dict[str, Any],
+    teachers: list[Trained],
+    sets: dict[str, tuple[int, EnsembleConfig]],
+) -> None:
+    """One Ray Data pass writing the train split's targets of `sets` (key -> (size, settings),
+    all of one M_T) into `root/<key>/train`, with the first set's actors, CPUs, GPUs and batch
+    size."""
+    run = next(iter(sets.values()))[1]
+    size = max(n for n, _ in sets.values())
+    ds = map_split(
+        manifest["splits"]["train"],
+        _CARRIED,
+        EnsembleActor,
+        {
+            "teachers": [t.checkpoint for t in teachers[:size]],
+            "sets": [(k, n, e) for k, (n, e) in sets.items()],
+            "gpu": run.gpus_per_actor > 0,
+        },
+        actors=run.actors,
+        cpus_per_actor=run.cpus_per_actor,
+        gpus_per_actor=run.gpus_per_actor,
+        batch_size=run.batch_size,
+    )
+    # Blocks leave in input order, so every run writes the same rows to the same file names:
+    # the students, which read the files in name order, are reproducible.
+    ds.context.execution_options.preserve_order = True
+    # Partitioned by set and split, without "name=" in the folder names: every set's rows land
+    # in distill/<key>/train, beside (not among) its manifest.json.
+    ds.write_parquet(root, partition_cols=[_SET, _SPLIT], partitioning_flavor=None)

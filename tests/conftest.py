@@ -136,7 +136,7 @@ STUDY = [
     "distill.from_sizes=[1,2]",
     "scaling.taus=[4]",
     "scaling.w_vars=[0]",
-    "scaling.mappings=[6/6/1:1]",
+    "scaling.mappings=[6/6/1:1,8/6]",  # 8/6: targets of another M_T, in a second pass
     "scaling.thresholds=[1.0]",
 ]
 

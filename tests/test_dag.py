@@ -40,6 +40,7 @@ STUDENTS = {
     "student-tau=4#0",
     "student-wvar=0#0",
     "student-MT=6-NS=6-1:1#0",
+    "student-MT=8-NS=6#0",
 }
 PHYSICS = {"constant-velocity#0", "cv-fan#0", "anchors#0"}  # fitted, not trained
 READINGS = {
@@ -70,10 +71,11 @@ def test_every_stage_leaves_its_output(tiny_study):
         assert (out / "models" / f"{model.key}.json").is_file()
         assert math.isfinite(model.metrics["train_loss"]) and model.metrics["epoch"] == 0
     # 3. ensemble: distillation shards with M_T-mode targets for every train example; one set
-    # per distinct (teachers, tau, M_T): K=1, K=2, and K=2 at tau=4 (the 1:1 and w_var students
-    # share the main targets)
+    # per distinct (teachers, tau, M_T): K=1, K=2, K=2 at tau=4 and K=2 at M_T=8 (the 1:1 and
+    # w_var students share the main targets)
     targets = done["targets"]
-    assert len({t["key"] for t in targets.values()}) == 3
+    assert len({t["key"] for t in targets.values()}) == 4
+    assert targets["student-MT=8-NS=6#0"]["ensemble"]["num_modes"] == 8
     assert targets["student-MT=6-NS=6-1:1#0"] is targets["student-K=2#0"]
     assert targets["student-K=1#0"]["teachers"] == [done["teachers"][0].key]
     main = targets["student-K=2#0"]
@@ -83,9 +85,10 @@ def test_every_stage_leaves_its_output(tiny_study):
     assert logits.shape == (main["rows"], cfg.ensemble.num_modes)
     assert set(TEACHER_KEYS) <= set(table.column_names)
     assert "fut_heading" in table.column_names  # what the students' oversampling classifies by
-    # one Ray Data pass built the three sets: each set's rows hold its own ensemble's targets,
-    # as the ensemble of its teachers computes them in this process, and its files in name
-    # order hold the train split's rows in their order (so the students are reproducible)
+    # two Ray Data passes (one per M_T) built the four sets: each set's rows hold its own
+    # ensemble's targets, as the ensemble of its teachers computes them in this process, and
+    # its files in name order hold the train split's rows in their order (so the students are
+    # reproducible)
     train = sorted(manifest.parent.glob("train/shard-*.parquet"))
     order = np.concatenate([read_shard(str(p), ["hist_xy"])["hist_xy"] for p in train])
     for t in {t["key"]: t for t in targets.values()}.values():
