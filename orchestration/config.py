@@ -167,7 +167,8 @@ class EnsembleConfig:
     """Stage 3: tempered, weighted teacher mixture aggregated to M_T modes (Ray Data)."""
 
     tau: float = 2.0  # pi ∝ pi^(1/tau) per teacher; the paper's 8 (for K=28 teachers of 64
-    # modes) gave worse students here than 1 or 2 on val, on the study and the default run (README)
+    # modes) gave students of worse minADE than 1, 2 or 4 on val in both synthetic studies and
+    # on the default run, where 2 was best over 3 seeds (README)
     weights: list[float] = field(default_factory=list)  # w_k; empty: uniform
     num_modes: int = 6  # M_T
     method: str = "aggregate"  # aggregate (MultiPath++), endpoint_nms, top
