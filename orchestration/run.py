@@ -272,9 +272,9 @@ def _run(cfg: Config, display: Display) -> dict[str, Any]:
             with tempfile.TemporaryDirectory() as tmp:
                 folder = Path(tmp)
                 if cfg.eval.figures:
-                    qualitative.draw(
+                    qualitative.draw(  # the examples of the split the table is of
                         cfg,
-                        manifest["splits"]["val"],
+                        manifest["splits"][cfg.eval.split],
                         [t.checkpoint for t in teachers],
                         trained[main_student(cfg)].checkpoint,
                         folder / "scenes.png",

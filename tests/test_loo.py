@@ -49,6 +49,10 @@ def test_loo_two_scenes_end_to_end(small_eth_ucy, tmp_path):
             "train.epochs=1",
             "train.batch_size=32",
             "train.val_examples=64",
+            # models of a second each: one worker group and one actor per stage cost less
+            # than two that start together on 2 CPUs
+            "train.max_parallel=1",
+            "ensemble.actors=1",
             f"data.root={small_eth_ucy}",
             "K=2",
             "model.num_modes=8",
@@ -91,3 +95,6 @@ def test_loo_two_scenes_end_to_end(small_eth_ucy, tmp_path):
     assert test["per_scene"]["eth"]["teacher"] != done["per_scene"]["eth"]["teacher"]
     assert (tmp_path / "out" / "results" / "loo-test.md").is_file()
     assert (tmp_path / "out" / "eth" / "results-test" / "results.md").is_file()
+    # its figure shows test examples, not val's again
+    figures = [tmp_path / "out" / "eth" / d / "scenes.png" for d in ("results", "results-test")]
+    assert figures[0].read_bytes() != figures[1].read_bytes()
