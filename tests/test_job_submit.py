@@ -74,6 +74,10 @@ def test_job_submit_runs_the_dag(cluster, tmp_path):
         "orchestration.run",
         "K=2",
         "preset=tiny",
+        # tiny models train in a second: one worker group per stage and one actor cost less
+        # than two starting together on the head's 2 CPUs
+        "train.max_parallel=1",
+        "ensemble.actors=1",
         f"output={out}",
     ]
     deadline = time.monotonic() + 120
