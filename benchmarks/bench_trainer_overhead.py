@@ -6,7 +6,9 @@
 
 A warm-up fit first starts what Ray makes once per session (the autoscaling coordinator), so
 both measured fits pay only what every trainer pays. The CPU seconds are read from /proc
-(Linux) for every process of the Ray instance, before and after each fit.
+(Linux) for every process of the Ray instance, before and after each fit. The wall time is
+split at the moment the function starts: before it, the controller, the worker group and the
+train context start; after it, the report and the teardown.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from orchestration.trainers import ShardTrainer
 
 
 def _sleep(config: dict) -> None:
+    with open(config["stamp"], "w") as f:  # when the function started, for the driver
+        f.write(repr(time.time()))
     time.sleep(config["sleep"])
     ray.train.report({"done": 1})
 
@@ -58,8 +62,11 @@ def _process_cpu() -> dict[int, tuple[str, float]]:
     return out
 
 
-def measure(trainer_cls: type, seconds: float, storage: str) -> tuple[float, dict[str, float]]:
-    """Wall seconds of one fit and the CPU seconds it cost per process kind."""
+def measure(
+    trainer_cls: type, seconds: float, storage: str
+) -> tuple[float, float, dict[str, float]]:
+    """Wall seconds of one fit, of it before its function started, and the CPU seconds it cost
+    per process kind."""
     seen: dict[int, tuple[str, float]] = {}
     stop = threading.Event()
 
@@ -71,21 +78,24 @@ def measure(trainer_cls: type, seconds: float, storage: str) -> tuple[float, dic
     before = _process_cpu()
     thread = threading.Thread(target=sample)
     thread.start()
-    t0 = time.perf_counter()
+    stamp = os.path.join(storage, f"started-{time.time_ns()}")
+    t0, start = time.perf_counter(), time.time()
     trainer_cls(
         _sleep,
-        train_loop_config={"sleep": seconds},
+        train_loop_config={"sleep": seconds, "stamp": stamp},
         scaling_config=ray.train.ScalingConfig(num_workers=1, resources_per_worker={"CPU": 1}),
         run_config=ray.train.RunConfig(name=f"overhead-{time.time_ns()}", storage_path=storage),
     ).fit()
     wall = time.perf_counter() - t0
+    with open(stamp) as f:
+        before_fn = float(f.read()) - start
     time.sleep(2.0)  # teardown
     stop.set()
     thread.join()
     cpu: collections.Counter[str] = collections.Counter()
     for pid, (kind, seconds_) in seen.items():
         cpu[kind] += seconds_ - before.get(pid, (kind, 0.0))[1]
-    return wall, dict(cpu)
+    return wall, before_fn, dict(cpu)
 
 
 def main() -> None:
@@ -98,7 +108,7 @@ def main() -> None:
     runs = {name: measure(cls, args.sleep, storage) for name, cls in
             (("TorchTrainer", TorchTrainer), ("ours", ShardTrainer))}  # fmt: skip
     kinds = sorted(
-        {k for _, cpu in runs.values() for k in cpu}, key=lambda k: -runs["ours"][1].get(k, 0)
+        {k for *_, cpu in runs.values() for k in cpu}, key=lambda k: -runs["ours"][2].get(k, 0)
     )
     print(
         f"one fit whose function sleeps {args.sleep:g} s, 1 worker, 2 CPUs; CPU seconds by process"
@@ -106,12 +116,16 @@ def main() -> None:
     print("| process | TorchTrainer | ours |")
     print("|---|---|---|")
     for kind in kinds:
-        cells = [f"{runs[n][1].get(kind, 0.0):.2f}" for n in runs]
+        cells = [f"{runs[n][2].get(kind, 0.0):.2f}" for n in runs]
         print(f"| {kind} | {' | '.join(cells)} |")
-    totals = {n: sum(cpu.values()) for n, (_, cpu) in runs.items()}
+    totals = {n: sum(cpu.values()) for n, (*_, cpu) in runs.items()}
     print(f"| **total CPU s** | {totals['TorchTrainer']:.2f} | {totals['ours']:.2f} |")
     print(f"| **fit wall s** | {runs['TorchTrainer'][0]:.1f} | {runs['ours'][0]:.1f} |")
-    outside = {n: wall - args.sleep for n, (wall, _) in runs.items()}
+    before = {n: start for n, (_, start, _) in runs.items()}
+    after = {n: wall - before[n] - args.sleep for n, (wall, *_) in runs.items()}
+    for label, part in (("before the function", before), ("after the function", after)):
+        print(f"| **fit wall s {label}** | {part['TorchTrainer']:.1f} | {part['ours']:.1f} |")
+    outside = {n: wall - args.sleep for n, (wall, *_) in runs.items()}
     print(
         f"ours / TorchTrainer: CPU {totals['ours'] / totals['TorchTrainer']:.2f}, "
         f"wall outside the sleep {outside['ours'] / outside['TorchTrainer']:.2f}"

@@ -207,4 +207,8 @@ def _write_targets(
     ds.context.execution_options.preserve_order = True
     # Partitioned by set and split, without "name=" in the folder names: every set's rows land
     # in distill/<key>/train, beside (not among) its manifest.json.
-    ds.write_parquet(root, partition_cols=[_SET, _SPLIT], partitioning_flavor=None)
+    # Without dictionary encoding: these columns are floats that rarely repeat, and trying to
+    # dictionary-encode them cost 4x the CPU of the plain encoding, for larger files.
+    ds.write_parquet(
+        root, partition_cols=[_SET, _SPLIT], partitioning_flavor=None, use_dictionary=False
+    )
