@@ -1,7 +1,8 @@
 K: 4
 seed: 0
 seeds: []
-output: /tmp/ethucy/eth
+teachers: []
+output: /work/runs/eth25/eth
 data:
   name: eth_ucy
   root: /work/shared/data/eth_ucy
@@ -23,6 +24,7 @@ data:
   split: train
   allow_missing_future: false
   map_spacing: 1.0
+  oversample: 0.0
 model:
   d_model: 48
   num_heads: 4
@@ -33,6 +35,7 @@ model:
   ff_mult: 4
   dropout: 0.0
   log_std_bound: 5.0
+  ensemble_heads: 1
 student:
   d_model: 16
   num_heads: 2
@@ -43,13 +46,16 @@ student:
   ff_mult: 2
   dropout: 0.0
   log_std_bound: 5.0
+  ensemble_heads: 1
 train:
   epochs: 2
+  student_epochs: 0
   batch_size: 64
   lr: 0.004
   warmup_steps: 100
   weight_decay: 0.01
   grad_clip: 0.25
+  bootstrap: true
   val_examples: 512
   num_workers: 1
   cpus_per_worker: 1.0
@@ -59,7 +65,7 @@ train:
   max_parallel: 0
   inject_failure_epoch: -1
 ensemble:
-  tau: 8.0
+  tau: 2.0
   weights: []
   num_modes: 20
   method: aggregate
@@ -109,8 +115,10 @@ scaling:
   - eth
   - hotel
   - univ
+  - zara1
+  - zara2
 mlflow:
-  tracking_uri: sqlite:////tmp/ethucy/mlflow.db
+  tracking_uri: sqlite:////work/runs/eth25/mlflow.db
   experiment: motion-distill
 ray:
   address: ''
