@@ -14,12 +14,10 @@ ratio, and the CPU seconds of every Ray process kind, read from /proc (Linux).
 from __future__ import annotations
 
 import argparse
-import collections
 import glob
 import io
 import os
 import tempfile
-import threading
 import time
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -29,7 +27,7 @@ import pyarrow.parquet as pq
 import ray
 import torch
 
-from benchmarks.bench_trainer_overhead import _process_cpu
+from benchmarks.ray_cpu import cpu_during
 from models.wayformer import Wayformer
 from orchestration import checkpoints, cluster
 from orchestration.config import RayConfig, load
@@ -44,27 +42,9 @@ def reading(cfg, manifest, teachers, out: str) -> tuple[float, dict[str, float]]
     """Wall seconds of one stage in a fresh Ray writing into `out`, and the CPU seconds per
     process kind."""
     cluster.start(RayConfig(num_cpus=2))
-    seen: dict[int, tuple[str, float]] = {}
-    stop = threading.Event()
-
-    def sample() -> None:  # actors end with the pass: sample while it runs
-        while not stop.is_set():
-            seen.update(_process_cpu())
-            time.sleep(0.5)
-
-    before = _process_cpu()
-    thread = threading.Thread(target=sample)
-    thread.start()
-    t0 = time.perf_counter()
-    build_targets(out, manifest, teachers, [(2, cfg.ensemble)])
-    wall = time.perf_counter() - t0
-    stop.set()
-    thread.join()
+    wall, _, cpu = cpu_during(lambda: build_targets(out, manifest, teachers, [(2, cfg.ensemble)]))
     ray.shutdown()
-    cpu: collections.Counter[str] = collections.Counter()
-    for pid, (kind, seconds) in seen.items():
-        cpu[kind] += seconds - before.get(pid, (kind, 0.0))[1]
-    return wall, dict(cpu)
+    return wall, cpu
 
 
 def main() -> None:

@@ -14,10 +14,8 @@ train context start; after it, the report and the teardown.
 from __future__ import annotations
 
 import argparse
-import collections
 import os
 import tempfile
-import threading
 import time
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -27,6 +25,7 @@ import ray
 import ray.train
 from ray.train.torch import TorchTrainer
 
+from benchmarks.ray_cpu import cpu_during
 from orchestration import cluster
 from orchestration.config import RayConfig
 from orchestration.trainers import ShardTrainer
@@ -39,63 +38,22 @@ def _sleep(config: dict) -> None:
     ray.train.report({"done": 1})
 
 
-def _process_cpu() -> dict[int, tuple[str, float]]:
-    """pid -> (kind, CPU seconds) of this process and Ray's."""
-    tick, out = os.sysconf("SC_CLK_TCK"), {}
-    for pid in (int(d) for d in os.listdir("/proc") if d.isdigit()):
-        try:
-            with open(f"/proc/{pid}/cmdline") as f:
-                cmd = f.read().replace("\0", " ")
-            with open(f"/proc/{pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if pid == os.getpid():
-            kind = "driver"
-        elif "ray::" in cmd:
-            kind = cmd.split()[0].removeprefix("ray::")
-        elif "raylet" in cmd or "gcs_server" in cmd or "dashboard" in cmd:
-            kind = "raylet, GCS, dashboard"
-        else:
-            continue
-        out[pid] = (kind, (int(fields[11]) + int(fields[12])) / tick)
-    return out
-
-
 def measure(
     trainer_cls: type, seconds: float, storage: str
 ) -> tuple[float, float, dict[str, float]]:
     """Wall seconds of one fit, of it before its function started, and the CPU seconds it cost
     per process kind."""
-    seen: dict[int, tuple[str, float]] = {}
-    stop = threading.Event()
-
-    def sample() -> None:  # processes that end during the fit are caught by sampling
-        while not stop.is_set():
-            seen.update(_process_cpu())
-            time.sleep(0.2)
-
-    before = _process_cpu()
-    thread = threading.Thread(target=sample)
-    thread.start()
     stamp = os.path.join(storage, f"started-{time.time_ns()}")
-    t0, start = time.perf_counter(), time.time()
-    trainer_cls(
+    trainer = trainer_cls(
         _sleep,
         train_loop_config={"sleep": seconds, "stamp": stamp},
         scaling_config=ray.train.ScalingConfig(num_workers=1, resources_per_worker={"CPU": 1}),
         run_config=ray.train.RunConfig(name=f"overhead-{time.time_ns()}", storage_path=storage),
-    ).fit()
-    wall = time.perf_counter() - t0
+    )
+    start = time.time()
+    wall, _, cpu = cpu_during(trainer.fit, settle=2.0)  # 2 s more: the teardown
     with open(stamp) as f:
-        before_fn = float(f.read()) - start
-    time.sleep(2.0)  # teardown
-    stop.set()
-    thread.join()
-    cpu: collections.Counter[str] = collections.Counter()
-    for pid, (kind, seconds_) in seen.items():
-        cpu[kind] += seconds_ - before.get(pid, (kind, 0.0))[1]
-    return wall, before_fn, dict(cpu)
+        return wall, float(f.read()) - start, cpu
 
 
 def main() -> None:
