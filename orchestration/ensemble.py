@@ -208,7 +208,7 @@ def _write_targets(
     # Partitioned by set and split, without "name=" in the folder names: every set's rows land
     # in distill/<key>/train, beside (not among) its manifest.json.
     # Without dictionary encoding: these columns are floats that rarely repeat, and trying to
-    # dictionary-encode them cost 4x the CPU of the plain encoding, for larger files.
+    # dictionary-encode them cost 3.5x the CPU of the plain encoding, for larger files.
     ds.write_parquet(
         root, partition_cols=[_SET, _SPLIT], partitioning_flavor=None, use_dictionary=False
     )
