@@ -70,72 +70,72 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--ensemble-scenes", type=int, default=2000)
     args = ap.parse_args()
-    out = tempfile.mkdtemp(prefix="bench-dag-")
-    base = [
-        "K=2",
-        f"data.num_scenes={args.scenes}",
-        f"train.epochs={args.epochs}",
-        f"output={out}",
-        f"mlflow.tracking_uri=sqlite:///{out}/mlflow.db",
-    ]
-    cfg = load(base)
-    manifest = prepare(cfg, data_dir(cfg))
-    t0 = time.perf_counter()
-    cluster.start(RayConfig(num_cpus=2))
-    ray_start = time.perf_counter() - t0
-    tracker = Tracker(cfg.mlflow.tracking_uri, "bench", "bench", {}, {})
-
-    def queued(launches):
-        return fit_all(launches, cfg.train, cfg.output, tracker)
-
-    def one_by_one(launches):
-        return [fit_all([launch], cfg.train, cfg.output, tracker)[0] for launch in launches]
-
-    def per_model(launches):  # the reference: a trainer per model, two at a time
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            return list(pool.map(lambda launch: one_by_one([launch])[0], launches))
-
-    seq_s, seq = _timed(one_by_one, _launches(cfg, manifest, [0, 1], "seq"))
-    par_s, par = _timed(queued, _launches(cfg, manifest, [0, 1], "par"))
-    ref4_s, _ = _timed(per_model, _launches(cfg, manifest, [0, 1, 2, 3], "ref4"))
-    q4_s, q4 = _timed(queued, _launches(cfg, manifest, [0, 1, 2, 3], "queue4"))
-
-    world = [*base, f"data.num_scenes={args.ensemble_scenes}"]
-    big = prepare(load(world), data_dir(load(world)))
-    ensemble_s = {}
-    for actors in (1, 2):
-        # a new tau per measurement: a new key, so nothing is reused
-        c = load([*world, f"ensemble.actors={actors}", f"ensemble.tau={actors + 7}"])
+    with tempfile.TemporaryDirectory(prefix="bench-dag-") as out:  # removed at the end
+        base = [
+            "K=2",
+            f"data.num_scenes={args.scenes}",
+            f"train.epochs={args.epochs}",
+            f"output={out}",
+            f"mlflow.tracking_uri=sqlite:///{out}/mlflow.db",
+        ]
+        cfg = load(base)
+        manifest = prepare(cfg, data_dir(cfg))
         t0 = time.perf_counter()
-        build_targets(c.output, big, par, [(2, c.ensemble)])
-        ensemble_s[actors] = time.perf_counter() - t0
+        cluster.start(RayConfig(num_cpus=2))
+        ray_start = time.perf_counter() - t0
+        tracker = Tracker(cfg.mlflow.tracking_uri, "bench", "bench", {}, {})
 
-    print(
-        f"train examples: {manifest['splits']['train']['examples']}, epochs: {args.epochs}, "
-        f"model: cpu_teacher (d_model {cfg.model.d_model}), 2 CPUs"
-    )
-    print("| measurement | seconds | ratio |")
-    print("|---|---|---|")
-    print(f"| 2 teachers one after the other | {seq_s:.1f} | |")
-    print(f"| 2 teachers in parallel | {par_s:.1f} | {seq_s / par_s:.2f}x faster |")
-    print(f"| 4 teachers, a trainer per model, 2 at a time (before) | {ref4_s:.1f} | |")
-    print(f"| 4 teachers, one queue per slot | {q4_s:.1f} | {ref4_s / q4_s:.2f}x faster |")
-    rows = big["splits"]["train"]["examples"]
-    print(f"| ensemble stage ({rows} rows, K=2), 1 actor | {ensemble_s[1]:.1f} | |")
-    print(
-        f"| ensemble stage, 2 actors | {ensemble_s[2]:.1f} | "
-        f"{ensemble_s[1] / ensemble_s[2]:.2f}x faster |"
-    )
-    print(f"| Ray start-up | {ray_start:.1f} | |")
-    print(
-        f"| sequential teachers: time outside their epochs | | "
-        f"{_outside(seq_s, seq, 1):.0%} of their wall time |"
-    )
-    print(
-        f"| 4 teachers in 2 queues: time outside their epochs | | "
-        f"{_outside(q4_s, q4, 2):.0%} of the slots' wall time |"
-    )
-    ray.shutdown()
+        def queued(launches):
+            return fit_all(launches, cfg.train, cfg.output, tracker)
+
+        def one_by_one(launches):
+            return [fit_all([launch], cfg.train, cfg.output, tracker)[0] for launch in launches]
+
+        def per_model(launches):  # the reference: a trainer per model, two at a time
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                return list(pool.map(lambda launch: one_by_one([launch])[0], launches))
+
+        seq_s, seq = _timed(one_by_one, _launches(cfg, manifest, [0, 1], "seq"))
+        par_s, par = _timed(queued, _launches(cfg, manifest, [0, 1], "par"))
+        ref4_s, _ = _timed(per_model, _launches(cfg, manifest, [0, 1, 2, 3], "ref4"))
+        q4_s, q4 = _timed(queued, _launches(cfg, manifest, [0, 1, 2, 3], "queue4"))
+
+        world = [*base, f"data.num_scenes={args.ensemble_scenes}"]
+        big = prepare(load(world), data_dir(load(world)))
+        ensemble_s = {}
+        for actors in (1, 2):
+            # a new tau per measurement: a new key, so nothing is reused
+            c = load([*world, f"ensemble.actors={actors}", f"ensemble.tau={actors + 7}"])
+            t0 = time.perf_counter()
+            build_targets(c.output, big, par, [(2, c.ensemble)])
+            ensemble_s[actors] = time.perf_counter() - t0
+
+        print(
+            f"train examples: {manifest['splits']['train']['examples']}, epochs: {args.epochs}, "
+            f"model: cpu_teacher (d_model {cfg.model.d_model}), 2 CPUs"
+        )
+        print("| measurement | seconds | ratio |")
+        print("|---|---|---|")
+        print(f"| 2 teachers one after the other | {seq_s:.1f} | |")
+        print(f"| 2 teachers in parallel | {par_s:.1f} | {seq_s / par_s:.2f}x faster |")
+        print(f"| 4 teachers, a trainer per model, 2 at a time (before) | {ref4_s:.1f} | |")
+        print(f"| 4 teachers, one queue per slot | {q4_s:.1f} | {ref4_s / q4_s:.2f}x faster |")
+        rows = big["splits"]["train"]["examples"]
+        print(f"| ensemble stage ({rows} rows, K=2), 1 actor | {ensemble_s[1]:.1f} | |")
+        print(
+            f"| ensemble stage, 2 actors | {ensemble_s[2]:.1f} | "
+            f"{ensemble_s[1] / ensemble_s[2]:.2f}x faster |"
+        )
+        print(f"| Ray start-up | {ray_start:.1f} | |")
+        print(
+            f"| sequential teachers: time outside their epochs | | "
+            f"{_outside(seq_s, seq, 1):.0%} of their wall time |"
+        )
+        print(
+            f"| 4 teachers in 2 queues: time outside their epochs | | "
+            f"{_outside(q4_s, q4, 2):.0%} of the slots' wall time |"
+        )
+        ray.shutdown()
 
 
 if __name__ == "__main__":

@@ -51,44 +51,46 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=2000)
     args = ap.parse_args()
-    out = tempfile.mkdtemp(prefix="bench-stage-")
-    base = [f"data.num_scenes={args.scenes}", f"output={out}"]
-    cfg = load(base)
-    manifest = prepare(cfg, data_dir(cfg))
-    teachers = []
-    for seed in (0, 1):
-        job = gt_job(cfg, manifest, cfg.model, seed, "teacher")
-        torch.manual_seed(seed)
-        folder = os.path.join(out, f"teacher-{seed}")
-        checkpoints.save(folder, Wayformer(job.model, job.sizes, job.stats), {})
-        teachers.append(Trained(f"teacher#{seed}", f"random-{seed}", folder, {}, ""))
-    runs = {}
-    for n in (1, 2):
-        runs[n] = reading(load([*base, f"ensemble.actors={n}"]), manifest, teachers, f"{out}/{n}")
-    rows = manifest["splits"]["train"]["examples"]
-    print(f"ensemble stage: {rows} train rows, K=2 x {cfg.model.d_model}-wide teachers, 2 CPUs")
-    print("| process | 1 actor, CPU s | 2 actors, CPU s |")
-    print("|---|---|---|")
-    kinds = sorted(
-        {k for _, cpu in runs.values() for k in cpu}, key=lambda k: -runs[2][1].get(k, 0.0)
-    )
-    for kind in kinds:
-        print(f"| {kind} | {runs[1][1].get(kind, 0.0):.1f} | {runs[2][1].get(kind, 0.0):.1f} |")
-    totals = {n: sum(cpu.values()) for n, (_, cpu) in runs.items()}
-    print(f"| **total CPU s** | {totals[1]:.1f} | {totals[2]:.1f} |")
-    print(f"| **wall s** | {runs[1][0]:.1f} | {runs[2][0]:.1f} |")
-    print(f"2 actors vs 1: {runs[1][0] / runs[2][0]:.2f}x faster by wall time")
-    tables = [pq.read_table(f) for f in glob.glob(f"{out}/2/distill/*/train/*.parquet")]
-    print("| encoding of the written targets | CPU s | MB |")
-    print("|---|---|---|")
-    for dictionary in (True, False):
-        t0, size = time.process_time(), 0
-        for table in tables:
-            buffer = io.BytesIO()
-            pq.write_table(table, buffer, use_dictionary=dictionary)
-            size += buffer.tell()
-        label = "dictionary (pyarrow's default)" if dictionary else "plain (the stage's)"
-        print(f"| {label} | {time.process_time() - t0:.2f} | {size / 1e6:.0f} |")
+    with tempfile.TemporaryDirectory(prefix="bench-stage-") as out:  # removed at the end
+        base = [f"data.num_scenes={args.scenes}", f"output={out}"]
+        cfg = load(base)
+        manifest = prepare(cfg, data_dir(cfg))
+        teachers = []
+        for seed in (0, 1):
+            job = gt_job(cfg, manifest, cfg.model, seed, "teacher")
+            torch.manual_seed(seed)
+            folder = os.path.join(out, f"teacher-{seed}")
+            checkpoints.save(folder, Wayformer(job.model, job.sizes, job.stats), {})
+            teachers.append(Trained(f"teacher#{seed}", f"random-{seed}", folder, {}, ""))
+        runs = {}
+        for n in (1, 2):
+            runs[n] = reading(
+                load([*base, f"ensemble.actors={n}"]), manifest, teachers, f"{out}/{n}"
+            )
+        rows = manifest["splits"]["train"]["examples"]
+        print(f"ensemble stage: {rows} train rows, K=2 x {cfg.model.d_model}-wide teachers, 2 CPUs")
+        print("| process | 1 actor, CPU s | 2 actors, CPU s |")
+        print("|---|---|---|")
+        kinds = sorted(
+            {k for _, cpu in runs.values() for k in cpu}, key=lambda k: -runs[2][1].get(k, 0.0)
+        )
+        for kind in kinds:
+            print(f"| {kind} | {runs[1][1].get(kind, 0.0):.1f} | {runs[2][1].get(kind, 0.0):.1f} |")
+        totals = {n: sum(cpu.values()) for n, (_, cpu) in runs.items()}
+        print(f"| **total CPU s** | {totals[1]:.1f} | {totals[2]:.1f} |")
+        print(f"| **wall s** | {runs[1][0]:.1f} | {runs[2][0]:.1f} |")
+        print(f"2 actors vs 1: {runs[1][0] / runs[2][0]:.2f}x faster by wall time")
+        tables = [pq.read_table(f) for f in glob.glob(f"{out}/2/distill/*/train/*.parquet")]
+        print("| encoding of the written targets | CPU s | MB |")
+        print("|---|---|---|")
+        for dictionary in (True, False):
+            t0, size = time.process_time(), 0
+            for table in tables:
+                buffer = io.BytesIO()
+                pq.write_table(table, buffer, use_dictionary=dictionary)
+                size += buffer.tell()
+            label = "dictionary (pyarrow's default)" if dictionary else "plain (the stage's)"
+            print(f"| {label} | {time.process_time() - t0:.2f} | {size / 1e6:.0f} |")
 
 
 if __name__ == "__main__":

@@ -61,10 +61,10 @@ def main() -> None:
     ap.add_argument("--sleep", type=float, default=8.0)
     args = ap.parse_args()
     cluster.start(RayConfig(num_cpus=2))
-    storage = tempfile.mkdtemp(prefix="bench-overhead-")
-    measure(ShardTrainer, args.sleep, storage)  # warm-up
-    runs = {name: measure(cls, args.sleep, storage) for name, cls in
-            (("TorchTrainer", TorchTrainer), ("ours", ShardTrainer))}  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="bench-overhead-") as storage:  # removed at the end
+        measure(ShardTrainer, args.sleep, storage)  # warm-up
+        runs = {name: measure(cls, args.sleep, storage) for name, cls in
+                (("TorchTrainer", TorchTrainer), ("ours", ShardTrainer))}  # fmt: skip
     kinds = sorted(
         {k for *_, cpu in runs.values() for k in cpu}, key=lambda k: -runs["ours"][2].get(k, 0)
     )
