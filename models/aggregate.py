@@ -177,6 +177,22 @@ def aggregate(
     return _unflatten(out.top(num_modes), mixture.batch_shape)
 
 
+def compile_kernels() -> None:
+    """Compiles the numba kernels for the mixtures the pipeline aggregates (float32 and float64
+    means), or loads them from numba's cache on disk if an earlier process wrote it.
+
+    A process that aggregates first compiles them (~14 s of CPU on 2 busy cores; ~1 s to load
+    from the cache), and the cache is written when a compile ends, so processes that start
+    together on a fresh install each compile. `orchestration.run` calls this in a thread of the
+    driver while the data is prepared, so the workers that aggregate later load the cache.
+    """
+    for dtype in (torch.float32, torch.float64):
+        g = torch.Generator().manual_seed(0)
+        mean = torch.randn(2, 8, 4, 2, generator=g, dtype=dtype)
+        mixture = TrajectoryMixture(torch.zeros(2, 8, dtype=dtype), mean, torch.zeros_like(mean))
+        aggregate(mixture, 2, backend="numba")
+
+
 def endpoint_nms(
     mixture: TrajectoryMixture, num_modes: int, *, threshold: float = 2.0
 ) -> TrajectoryMixture:

@@ -25,6 +25,7 @@ exit_on_bad_config(__name__)
 
 import json
 import tempfile
+import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -32,6 +33,7 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
+from models.aggregate import compile_kernels
 from orchestration import cluster, qualitative, report
 from orchestration.config import Config, ConfigError, data_fingerprint, fingerprint, to_dict
 from orchestration.evaluate import check_split, evaluate
@@ -233,6 +235,10 @@ def _run(cfg: Config, display: Display) -> dict[str, Any]:
     uri = resolve_uri(cfg.mlflow.tracking_uri, cfg.output)
     check_output(cfg.output)
     out = data_dir(cfg)
+    # The aggregation kernels, compiled (or loaded from numba's cache) beside the preparation:
+    # on a fresh install each teacher's first validation compiled them, 14-16 s of each.
+    kernels = threading.Thread(target=compile_kernels, name="numba", daemon=True)
+    kernels.start()
     with display.stage("1/5 prepare"):
         manifest = prepare(cfg, out)
         display.note(summary(manifest, out))
@@ -257,6 +263,7 @@ def _run(cfg: Config, display: Display) -> dict[str, Any]:
         # free slots, and train beside the students otherwise (K=4 on 2 slots: a round saved).
         gt_only = baseline_launches(cfg, manifest)
         early = (-cfg.K) % parallel_slots(cfg.train)
+        kernels.join()
         with display.stage("2/5 teachers"):
             teachers, first = train_teachers(cfg, manifest, tracker, gt_only[:early])
         plans = students(cfg)

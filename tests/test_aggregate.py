@@ -4,6 +4,9 @@ and the fast paths equal the plain reference."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -360,3 +363,36 @@ def test_gpu_matches_cpu(refine: str) -> None:
     gpu = aggregate(mix.to("cuda"), 6, refine=refine).to("cpu")  # torch
     assert torch.allclose(cpu.mean, gpu.mean, atol=1e-3)
     assert torch.allclose(cpu.probs(), gpu.probs(), atol=1e-4)
+
+
+_PIPELINE_AGGREGATIONS = """
+import torch
+from models import aggregate_numba
+from models.aggregate import aggregate, compile_kernels
+from models.mixture import TrajectoryMixture
+
+compile_kernels()
+kernels = (aggregate_numba._cover_assign_batch, aggregate_numba._moments_batch)
+compiled = [set(k.signatures) for k in kernels]
+assert all(len(s) == 2 for s in compiled), compiled  # float32 and float64 means
+g = torch.Generator().manual_seed(3)
+for dtype in (torch.float32, torch.float64):  # a teacher's output, and an ensemble's
+    mean = torch.randn(5, 64, 80, 2, generator=g, dtype=dtype) * 10
+    mixture = TrajectoryMixture(torch.randn(5, 64, dtype=dtype), mean, mean * 0 - 1.0)
+    for variance in ("members", "total"):
+        aggregate(mixture, 6, iterations=2, variance=variance)
+    aggregate(mixture, 6, iterations=0)
+assert [set(k.signatures) for k in kernels] == compiled, "compiled again"
+"""
+
+
+def test_compile_kernels_compiles_every_signature_the_pipeline_aggregates_with():
+    # The driver compiles the kernels before any worker aggregates, so that the workers load
+    # numba's cache instead of each compiling (14-16 s of a teacher's first validation): any
+    # signature it missed would be compiled again by every worker that meets it. In a process
+    # of its own: this one has compiled whatever the tests before it aggregated.
+    root = Path(__file__).resolve().parent.parent
+    done = subprocess.run(
+        [sys.executable, "-c", _PIPELINE_AGGREGATIONS], cwd=root, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
