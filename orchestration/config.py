@@ -134,6 +134,8 @@ class TrainConfig:
     grad_clip: float = 0.25  # 1.0 let one seed in four plateau at 0.82x the fan (README)
     bootstrap: bool = True  # multi-head teachers: each head on its own Poisson(1) resample of
     # every batch; false: every head on every example (heads then differ by initialisation)
+    mirror: float = 0.0  # share of training examples mirrored left-right (y -> -y in the
+    # agent frame), drawn anew every epoch: for pedestrians; driving has a handedness
     val_examples: int = 512  # val examples scored after each epoch (rank 0)
     num_workers: int = 1  # Ray Train workers per model (data parallel)
     cpus_per_worker: float = 1.0
@@ -544,6 +546,7 @@ def _check_pipeline(cfg: Config) -> None:
         _check(getattr(t, key) >= 1, f"train.{key}", f"must be >= 1, got {getattr(t, key)}")
     _check(t.student_epochs >= 0, "train.student_epochs", f"must be >= 0, got {t.student_epochs}")
     _check(t.lr > 0, "train.lr", f"must be > 0, got {t.lr}")
+    _check(0 <= t.mirror <= 1, "train.mirror", f"must be in [0, 1], got {t.mirror}")
     _check(t.warmup_steps >= 0, "train.warmup_steps", f"must be >= 0, got {t.warmup_steps}")
     _check(t.weight_decay >= 0, "train.weight_decay", f"must be >= 0, got {t.weight_decay}")
     _check(t.grad_clip > 0, "train.grad_clip", f"must be > 0, got {t.grad_clip}")

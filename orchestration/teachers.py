@@ -43,6 +43,8 @@ def train_key(
     # bootstrap changes only multi-head models, and only when off: other keys stay as they were
     if model.ensemble_heads == 1 or train["bootstrap"]:
         del train["bootstrap"]
+    if not train["mirror"]:  # likewise mirroring, only when on
+        del train["mirror"]
     # only when on, so the keys of runs without oversampling stay what they were
     oversample = {"oversample": cfg.data.oversample} if cfg.data.oversample else {}
     # likewise the heads: a single-head model keeps the key it had before models had heads
@@ -92,6 +94,7 @@ def gt_job(
         weight_decay=t.weight_decay,
         grad_clip=t.grad_clip,
         bootstrap=t.bootstrap,
+        mirror=t.mirror,
         torch_threads=t.torch_threads,
         train_rows=manifest["splits"]["train"]["examples"],
         val_paths=[s["path"] for s in manifest["splits"]["val"]["shards"]],

@@ -5,8 +5,9 @@ and teardown (actors, placement group, imports, the train context) are paid once
 once per model. One loop, two losses: `gt` (the Wayformer ground-truth loss: teachers and the
 baseline; a teacher with E heads trains each head on its own bootstrap resample of the batch)
 and `distill` (the student: L_DistillNLL + w_gt L_gt); both read their shards straight from
-storage, reshuffled each epoch. AdamW with a linear warm-up and then a linear decay to 0 (the
-paper decays linearly; the warm-up keeps the first steps of a short CPU run from wrecking the
+storage, reshuffled each epoch (with `train.mirror`, a share of the examples mirrored
+left-right). AdamW with a linear warm-up and then a linear decay to 0 (the paper decays
+linearly; the warm-up keeps the first steps of a short CPU run from wrecking the
 initialisation). Each epoch ends with a checkpoint and a report naming the model of the queue it
 belongs to; a restarted worker group resumes the queue at its last checkpoint.
 """
@@ -38,6 +39,7 @@ from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
 from orchestration.progress import Progress
 from orchestration.runlog import RunLog
+from scenes.augment import mirror
 from scenes.schema import SceneSizes
 from scenes.shards import iter_batches
 from scenes.stats import DataStats
@@ -63,6 +65,7 @@ class TrainJob:
         repeat: Rows of `train_paths` read twice per epoch (rare-trajectory oversampling).
         bootstrap: A multi-head model's heads each see their own resample of every batch
             (else every head sees every example once).
+        mirror: Share of training examples mirrored left-right (`scenes.augment.mirror`).
         val_paths: Example shards scored after each epoch.
         val_examples: How many val examples to score.
         eval_modes: Modes the val minADE/minFDE read (aggregated down to).
@@ -92,6 +95,7 @@ class TrainJob:
     train_paths: list[str] = field(default_factory=list)
     repeat: dict[str, np.ndarray] = field(default_factory=dict)
     bootstrap: bool = True
+    mirror: float = 0.0
     loss: LossConfig | None = None
     run: RunLog | None = None
     progress: Progress = field(default_factory=Progress)
@@ -112,6 +116,22 @@ def _train_batches(job: TrainJob, epoch: int) -> Iterator[dict[str, torch.Tensor
         drop_last=True,
         repeat=job.repeat,
     )
+
+
+def mirror_stream(seed: int, epoch: int, rank: int) -> torch.Generator:
+    """The draws of which examples to mirror: one stream per seed, epoch and rank (a resumed
+    epoch mirrors what it mirrored the first time), apart from the bootstrap's."""
+    return torch.Generator().manual_seed(2**62 + (seed * 1000 + epoch) * 1000 + rank)
+
+
+def mirrored(
+    batch: dict[str, torch.Tensor], share: float, flips: torch.Generator
+) -> dict[str, torch.Tensor]:
+    """The batch with each example mirrored left-right with probability `share` (no draw at 0,
+    so runs without mirroring are as they were)."""
+    if not share:
+        return batch
+    return mirror(batch, torch.rand(len(batch["fut_xy"]), generator=flips) < share)
 
 
 def _loss(
@@ -263,8 +283,9 @@ def _train(job: TrainJob, index: int, resume: _Resume | None) -> None:
         # the heads' bootstrap counts: one stream per seed, epoch and rank (so a resumed epoch
         # draws what it drew the first time)
         resample = torch.Generator().manual_seed((job.seed * 1000 + epoch) * 1000 + rank)
+        flips = mirror_stream(job.seed, epoch, rank)
         for batch in _train_batches(job, epoch):
-            batch = {k: v.to(device) for k, v in batch.items()}
+            batch = {k: v.to(device) for k, v in mirrored(batch, job.mirror, flips).items()}
             loss = _loss(model, batch, job, resample)
             total += step(model, loss, opt, schedule, job.grad_clip)
             steps += 1

@@ -65,7 +65,7 @@ def test_multi_head_teachers_from_the_model_or_an_entry():
         load(["model.ensemble_heads=4", "ensemble.num_modes=129"])
 
 
-def test_heads_and_bootstrap_enter_a_models_key_only_where_they_change_it():
+def test_heads_bootstrap_and_mirroring_enter_a_models_key_only_where_they_change_it():
     def key(*overrides: str) -> str:
         cfg = load(list(overrides))
         return train_key(cfg, "teacher", "data", cfg.teacher_models()[0], 0)
@@ -75,6 +75,9 @@ def test_heads_and_bootstrap_enter_a_models_key_only_where_they_change_it():
     multi = key("model.ensemble_heads=4")
     assert multi != single
     assert key("model.ensemble_heads=4", "train.bootstrap=false") not in (single, multi)
+    assert key("train.mirror=0.5") not in (single, multi)  # mirrored examples: another model
+    with pytest.raises(ConfigError, match=r"^train\.mirror: must be in \[0, 1\]"):
+        load(["train.mirror=1.5"])
 
 
 def test_students_train_their_own_epochs_and_a_model_keeps_its_key_whichever_field_sets_them():

@@ -11,7 +11,15 @@ import torch
 from losses.groundtruth import groundtruth_loss
 from models.presets import get_preset
 from models.wayformer import Wayformer
-from orchestration.training import TrainJob, _loss, optimizer, step, validate
+from orchestration.training import (
+    TrainJob,
+    _loss,
+    mirror_stream,
+    mirrored,
+    optimizer,
+    step,
+    validate,
+)
 from scenes import stats, synthetic
 from scenes.schema import SceneSizes
 from scenes.shards import collate
@@ -95,3 +103,21 @@ def test_the_gt_loss_of_a_multi_head_model_resamples_per_head_unless_told_not(da
     torch.testing.assert_close(resampled, _loss(model, batch, job, gen().manual_seed(1)))
     off = replace(job, bootstrap=False)
     torch.testing.assert_close(_loss(model, batch, off, gen().manual_seed(1)), each_once)
+
+
+def test_the_loop_mirrors_the_share_of_examples_it_is_told_and_redraws_each_epoch(data) -> None:
+    train, _ = data
+    n = len(train["fut_xy"])
+
+    def flipped(share: float, epoch: int) -> torch.Tensor:
+        out = mirrored(train, share, mirror_stream(seed=1, epoch=epoch, rank=0))
+        return (out["fut_xy"][..., 1] != train["fut_xy"][..., 1]).any(dim=-1)
+
+    moved = train["fut_xy"][..., 1].abs().amax(dim=-1) > 0  # a row with no y cannot show it
+    assert moved.sum() > n // 2
+    assert mirrored(train, 0.0, mirror_stream(1, 0, 0)) is train  # off: not even a draw
+    assert flipped(1.0, 0)[moved].all()
+    half = flipped(0.5, 0)[moved].float().mean()
+    assert 0.25 < half < 0.75
+    assert torch.equal(flipped(0.5, 0), flipped(0.5, 0))  # a resumed epoch draws the same
+    assert not torch.equal(flipped(0.5, 0), flipped(0.5, 1))
