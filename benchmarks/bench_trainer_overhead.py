@@ -29,6 +29,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
@@ -38,7 +39,7 @@ import ray.train
 from ray.train.torch import TorchTrainer
 from ray.train.v2._internal.constants import DEFAULT_HEALTH_CHECK_INTERVAL_S
 
-from benchmarks.ray_cpu import cpu_during, process_cpu
+from benchmarks.ray_cpu import cpu_between, cpu_during, process_cpu
 from orchestration import cluster
 from orchestration.config import RayConfig
 from orchestration.trainers import ShardTrainer
@@ -72,9 +73,8 @@ class Fit:
     cpu: dict[str, float]  # CPU seconds per process kind
 
 
-def measure(trainer_cls: type, seconds: float, storage: str) -> Fit:
-    """One fit: its wall seconds, split at its function's start and end, and the CPU seconds it
-    cost per process kind."""
+def _trainer(trainer_cls: type, seconds: float, storage: str) -> tuple[Any, str]:
+    """A one-worker trainer of `_sleep` for `seconds`, and the file its function stamps."""
     stamp = os.path.join(storage, f"started-{time.time_ns()}")
     trainer = trainer_cls(
         _sleep,
@@ -82,6 +82,13 @@ def measure(trainer_cls: type, seconds: float, storage: str) -> Fit:
         scaling_config=ray.train.ScalingConfig(num_workers=1, resources_per_worker={"CPU": 1}),
         run_config=ray.train.RunConfig(name=f"overhead-{time.time_ns()}", storage_path=storage),
     )
+    return trainer, stamp
+
+
+def measure(trainer_cls: type, seconds: float, storage: str) -> Fit:
+    """One fit: its wall seconds, split at its function's start and end, and the CPU seconds it
+    cost per process kind."""
+    trainer, stamp = _trainer(trainer_cls, seconds, storage)
     start = time.time()
     wall, _, cpu = cpu_during(trainer.fit, settle=2.0)  # 2 s more: the teardown
     with open(stamp) as f:
@@ -92,13 +99,7 @@ def measure(trainer_cls: type, seconds: float, storage: str) -> Fit:
 def steady(storage: str, window: float = STEADY_S) -> dict[str, float]:
     """CPU seconds per process kind over `window` s in the middle of a long fit's function:
     what a running trainer costs while its model trains (its polls among it)."""
-    stamp = os.path.join(storage, f"started-{time.time_ns()}")
-    trainer = ShardTrainer(
-        _sleep,
-        train_loop_config={"sleep": window + 20.0, "stamp": stamp},
-        scaling_config=ray.train.ScalingConfig(num_workers=1, resources_per_worker={"CPU": 1}),
-        run_config=ray.train.RunConfig(name=f"steady-{time.time_ns()}", storage_path=storage),
-    )
+    trainer, stamp = _trainer(ShardTrainer, window + 20.0, storage)
     fit = threading.Thread(target=trainer.fit)
     fit.start()
     while not os.path.exists(stamp):
@@ -108,11 +109,7 @@ def steady(storage: str, window: float = STEADY_S) -> dict[str, float]:
     time.sleep(window)
     after = process_cpu()
     fit.join()
-    cpu: dict[str, float] = {}
-    for pid, (kind, seconds) in after.items():
-        if pid in before:
-            cpu[kind] = cpu.get(kind, 0.0) + seconds - before[pid][1]
-    return cpu
+    return cpu_between(before, {pid: v for pid, v in after.items() if pid in before})
 
 
 def session(

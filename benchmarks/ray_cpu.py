@@ -60,7 +60,15 @@ def cpu_during(fn: Callable[[], R], settle: float = 0.0) -> tuple[float, R, dict
     time.sleep(settle)
     stop.set()
     thread.join()
+    return wall, out, cpu_between(before, seen)
+
+
+def cpu_between(
+    before: dict[int, tuple[str, float]], after: dict[int, tuple[str, float]]
+) -> dict[str, float]:
+    """CPU seconds per process kind from one `process_cpu()` reading to a later one (a process
+    absent from `before` counts from 0: it started in between)."""
     cpu: collections.Counter[str] = collections.Counter()
-    for pid, (kind, seconds) in seen.items():
+    for pid, (kind, seconds) in after.items():
         cpu[kind] += seconds - before.get(pid, (kind, 0.0))[1]
-    return wall, out, dict(cpu)
+    return dict(cpu)

@@ -25,14 +25,18 @@ def mirror(batch: dict[str, torch.Tensor], flip: torch.Tensor) -> dict[str, torc
         batch: Collated columns, each `[B, ...]`; xy columns end in `2`.
         flip: `[B]` bool, which examples to mirror.
     """
+    sign = 1.0 - 2.0 * flip.double()  # [B]: -1 where mirrored
     out = dict(batch)
-    for key in XY_KEYS:
-        if key in batch:
-            sign = torch.ones(len(flip), 2, dtype=batch[key].dtype, device=batch[key].device)
-            sign[flip, 1] = -1.0
-            out[key] = batch[key] * sign.view(len(flip), *[1] * (batch[key].dim() - 2), 2)
     for key in HEADING_KEYS:
         if key in batch:
-            sign = 1.0 - 2.0 * flip.to(batch[key].dtype)
-            out[key] = batch[key] * sign.view(len(flip), *[1] * (batch[key].dim() - 1))
+            out[key] = batch[key] * _per_example(sign, batch[key])
+    for key in XY_KEYS:
+        if key in batch:
+            x, y = batch[key][..., 0], batch[key][..., 1]
+            out[key] = torch.stack((x, y * _per_example(sign, y)), -1)
     return out
+
+
+def _per_example(sign: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """`sign [B]` shaped to broadcast over `like [B, ...]`, in its dtype."""
+    return sign.to(like.dtype).view(len(sign), *[1] * (like.dim() - 1))
