@@ -1,6 +1,10 @@
 """DAG benchmarks on this machine (2 CPUs), each ratio measured in one run:
 
-1. K=2 teachers trained in parallel vs one after the other (wall-time ratio);
+1. K=2 teachers trained in parallel vs one after the other (wall-time ratio), after one
+   trainer that warms the session up (the first trainer of a Ray session took ~6 s longer
+   than the next ones here), in `--pairs` pairs ordered seq, par, par, seq, ... so that a
+   machine that slows down or speeds up mid-run moves both sides alike; each pair's ratio and
+   the ratio of the sums are printed (pairs differ by 0.1-0.3 on this machine);
 2. K=4 teachers in one queue per slot (today's `fit_all`: a worker group trains model after
    model) vs one trainer per model, two at a time (the reference: how `fit_all` ran before);
 3. the ensemble stage with 2 actors vs 1 (wall-time ratio), on the train split of a larger
@@ -11,7 +15,7 @@
    outside the models' epochs (worker-group start, teardown) for sequential single-model
    trainers and for the queues.
 
-    python -m benchmarks.bench_dag [--scenes 300] [--epochs 2] [--ensemble-scenes 2000]
+    python -m benchmarks.bench_dag [--scenes 300] [--epochs 2] [--pairs 2] [--ensemble-scenes 2000]
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--pairs", type=int, default=2)
     ap.add_argument("--ensemble-scenes", type=int, default=2000)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-dag-") as out:  # removed at the end
@@ -95,8 +100,15 @@ def main() -> None:
             with ThreadPoolExecutor(max_workers=2) as pool:
                 return list(pool.map(lambda launch: one_by_one([launch])[0], launches))
 
-        seq_s, seq = _timed(one_by_one, _launches(cfg, manifest, [0, 1], "seq"))
-        par_s, par = _timed(queued, _launches(cfg, manifest, [0, 1], "par"))
+        queued(_launches(cfg, manifest, [0], "warm-up"))
+        fits = {"seq": one_by_one, "par": queued}
+        pairs = []  # per pair: mode -> (wall seconds, the trained teachers)
+        for i in range(args.pairs):
+            order = ("seq", "par") if i % 2 == 0 else ("par", "seq")
+            pairs.append(
+                {m: _timed(fits[m], _launches(cfg, manifest, [0, 1], f"{m}{i}")) for m in order}
+            )
+        par = pairs[-1]["par"][1]  # teachers for the ensemble rows
         ref4_s, _ = _timed(per_model, _launches(cfg, manifest, [0, 1, 2, 3], "ref4"))
         q4_s, q4 = _timed(queued, _launches(cfg, manifest, [0, 1, 2, 3], "queue4"))
 
@@ -116,8 +128,16 @@ def main() -> None:
         )
         print("| measurement | seconds | ratio |")
         print("|---|---|---|")
-        print(f"| 2 teachers one after the other | {seq_s:.1f} | |")
-        print(f"| 2 teachers in parallel | {par_s:.1f} | {seq_s / par_s:.2f}x faster |")
+        for i, pair in enumerate(pairs, 1):
+            seq_s, par_s = pair["seq"][0], pair["par"][0]
+            print(f"| pair {i}: 2 teachers one after the other | {seq_s:.1f} | |")
+            print(
+                f"| pair {i}: 2 teachers in parallel | {par_s:.1f} | {seq_s / par_s:.2f}x faster |"
+            )
+        total = {m: sum(pair[m][0] for pair in pairs) for m in fits}
+        print(
+            f"| 2 teachers in parallel, all pairs | | {total['seq'] / total['par']:.2f}x faster |"
+        )
         print(f"| 4 teachers, a trainer per model, 2 at a time (before) | {ref4_s:.1f} | |")
         print(f"| 4 teachers, one queue per slot | {q4_s:.1f} | {ref4_s / q4_s:.2f}x faster |")
         rows = big["splits"]["train"]["examples"]
@@ -129,7 +149,7 @@ def main() -> None:
         print(f"| Ray start-up | {ray_start:.1f} | |")
         print(
             f"| sequential teachers: time outside their epochs | | "
-            f"{_outside(seq_s, seq, 1):.0%} of their wall time |"
+            f"{_outside(*pairs[-1]['seq'], 1):.0%} of their wall time |"
         )
         print(
             f"| 4 teachers in 2 queues: time outside their epochs | | "
