@@ -6,9 +6,12 @@ batch, and for every target set tempers the weights of its teachers (the first `
 mixes with w_k and reduces their modes to M_T (MultiPath++ aggregation by default). The sets
 share the teachers' forward passes, and the pass pays Ray Data's start-up (file listing, actor
 processes, model loading) once instead of once per set.
-Output, per set: distillation shards = the example columns the student reads (and those its
-oversampling classifies by) plus `teacher_logits [M_T]`, `teacher_mean [M_T, T, 2]`,
-`teacher_log_std`, in `distill/<key>/train`.
+Output, per set: `teacher_logits [M_T]`, `teacher_mean [M_T, T, 2]` and `teacher_log_std` in
+`distill/<key>/train`, one row per train example with the index of its train shard (`shard`),
+without the example itself: a student reads its inputs from the train shards and these files
+beside them (`scenes.shards.Beside`). Copying the inputs in made the files 2.7x larger. Ray
+Data keeps a file's rows in their order (`preserve_order`) but not the order of the files (it
+read the default run's fourth train shard before its third), hence the shard index.
 An actor holds one batch at a time (times the number of sets), so its memory depends on batch
 size, K and the sets, not on the data.
 """
@@ -30,15 +33,15 @@ from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
 from orchestration.config import EnsembleConfig, Reduction, fingerprint
 from orchestration.fanout import map_split
-from orchestration.oversampling import CLASSIFY_KEYS
 from orchestration.trainers import Trained
-from orchestration.training import TARGET_KEYS, TEACHER_KEYS
-from scenes.shards import collate, filesystem, read_json, write_json
+from orchestration.training import TEACHER_KEYS
+from scenes.shards import SHARD, collate, filesystem, read_json, write_json
 
 # Knobs of how the stage runs, not of what it computes.
 _NOT_RESULT = ("actors", "cpus_per_actor", "gpus_per_actor", "batch_size")
-# The example columns a distillation shard carries over.
-_CARRIED = list(dict.fromkeys([*INPUT_KEYS, *TARGET_KEYS, *CLASSIFY_KEYS]))
+# The columns of a target set's files. They are in its key, so a set written when the files
+# carried the examples' columns too is rebuilt, not read as one of today's.
+_COLUMNS = [*TEACHER_KEYS, SHARD]
 # The pass's partition columns: which set a row belongs to, and its split (folder names only).
 _SET, _SPLIT = "target_set", "split"
 
@@ -75,12 +78,13 @@ def load_models(paths: list[str], device: str = "cpu") -> list[Wayformer]:
 
 
 class EnsembleActor:
-    """A Ray Data actor: example batch -> the same rows once per target set, each with that
-    set's M_T-mode targets and its key (`_SET`).
+    """A Ray Data actor: example batch -> its rows' targets once per target set, each set's
+    M_T-mode targets with its key (`_SET`).
 
     Args:
         teachers: Checkpoints of every teacher a set uses; a set of size k uses the first k.
         sets: (key, size, ensemble settings) per target set.
+        shards: The split's shard paths, in order (their names differ).
         gpu: Run on CUDA where there is one.
         threads: torch intra-op threads.
     """
@@ -89,6 +93,7 @@ class EnsembleActor:
         self,
         teachers: list[str],
         sets: list[tuple[str, int, EnsembleConfig]],
+        shards: list[str],
         gpu: bool,
         threads: int,
     ) -> None:
@@ -97,6 +102,7 @@ class EnsembleActor:
         # the members' forward (stacked on a GPU); each set tempers and mixes its own
         self.teachers = Ensemble(load_models(teachers, self.device))
         self.sets = sets
+        self.shards = {path.rsplit("/", 1)[-1]: i for i, path in enumerate(shards)}
 
     @torch.no_grad()
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -104,11 +110,13 @@ class EnsembleActor:
         outputs = self.teachers.member_outputs(inputs)
         members = list(self.teachers.members)
         rows = len(next(iter(batch.values())))
+        # Ray Data's path without its folder (and scheme): the shard's name in the split
+        shard = np.array([self.shards[str(p).rsplit("/", 1)[-1]] for p in batch["path"]])
         parts = []
         for key, size, e in self.sets:
             mixture = mix(members[:size], outputs[:size], e.tau, e.weights or None)
             reduced = reduce_modes(mixture, e.num_modes, e.reduction())
-            part = dict(batch)
+            part = {SHARD: shard}
             values = (reduced.logits, reduced.mean, reduced.log_std)
             for name, value in zip(TEACHER_KEYS, values, strict=True):
                 part[name] = value.float().cpu().numpy()
@@ -121,7 +129,7 @@ class EnsembleActor:
 def ensemble_key(e: EnsembleConfig, teachers: list[Trained]) -> str:
     """Distillation targets depend on the teachers and the ensemble settings, nothing else."""
     settings = {k: v for k, v in asdict(e).items() if k not in _NOT_RESULT}
-    what = {"teachers": [t.key for t in teachers], "ensemble": settings, "columns": _CARRIED}
+    what = {"teachers": [t.key for t in teachers], "ensemble": settings, "columns": _COLUMNS}
     return fingerprint(what)
 
 
@@ -190,20 +198,21 @@ def _write_targets(
     size = max(n for n, _ in sets.values())
     ds = map_split(
         manifest["splits"]["train"],
-        _CARRIED,
+        list(INPUT_KEYS),
         EnsembleActor,
         {
             "teachers": [t.checkpoint for t in teachers[:size]],
             "sets": [(k, n, e) for k, (n, e) in sets.items()],
+            "shards": [s["path"] for s in manifest["splits"]["train"]["shards"]],
             "gpu": run.gpus_per_actor > 0,
         },
         actors=run.actors,
         cpus_per_actor=run.cpus_per_actor,
         gpus_per_actor=run.gpus_per_actor,
         batch_size=run.batch_size,
+        with_paths=True,
     )
-    # Blocks leave in input order, so every run writes the same rows to the same file names:
-    # the students, which read the files in name order, are reproducible.
+    # A file's rows leave in its order, which the students read them in (`Beside`).
     ds.context.execution_options.preserve_order = True
     # Partitioned by set and split, without "name=" in the folder names: every set's rows land
     # in distill/<key>/train, beside (not among) its manifest.json.

@@ -18,6 +18,7 @@ def map_split(
     cpus_per_actor: float,
     gpus_per_actor: float = 0.0,
     batch_size: int,
+    with_paths: bool = False,
 ) -> ray.data.Dataset:
     """`actor(**kwargs)` mapped over numpy batches of one split of a prepare manifest.
 
@@ -30,9 +31,12 @@ def map_split(
         cpus_per_actor: Fractional on small machines (2 actors of 1 CPU deadlock on 2 CPUs).
         gpus_per_actor: GPUs per actor.
         batch_size: Rows per call.
+        with_paths: Also give every row its shard's path (column `path`, as Ray Data spells
+            it: no scheme for object storage).
     """
     paths = [s["path"] for s in split["shards"]]
-    ds = ray.data.read_parquet(paths).select_columns(columns)
+    ds = ray.data.read_parquet(paths, include_paths=with_paths)
+    ds = ds.select_columns([*columns, "path"] if with_paths else columns)
     # Small inputs arrive as one block: split them so that every actor gets work.
     ds = ds.repartition(max(2 * actors, -(-split["examples"] // (4 * batch_size))))
     return ds.map_batches(

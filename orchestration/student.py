@@ -1,5 +1,6 @@
-"""Stage 4, students: Ray Train on the distillation shards (read straight from storage, as the
-teachers read theirs), with L = L_DistillNLL + w_gt * L_gt in each plan's form.
+"""Stage 4, students: Ray Train on the train split's examples and their distillation targets
+(both read straight from storage, as the teachers read theirs), with L = L_DistillNLL +
+w_gt * L_gt in each plan's form.
 
 The targets of every plan (its teachers and ensemble settings) are built first (stage 3), in one
 Ray Data pass for every distinct key, then all students train, one queue per slot."""
@@ -36,14 +37,15 @@ def _launch(
     )
     loss = LossConfig(form=d.form, w_var=d.w_var, num_samples=d.num_samples, w_gt=d.w_gt)
     folder = targets["folder"]
+    # the train split's examples, with the targets beside them: a student sees its batches in
+    # the order of the baseline of its seed
     job = replace(
         gt_job(cfg, manifest, plan.model, plan.seed, "student"),
         kind="distill",
-        train_paths=list_shards(folder),
-        train_rows=targets["rows"],
+        target_paths=list_shards(folder),
         loss=loss,
     )
-    job, oversampling = oversampled(cfg, job, f"distill/{targets['key']}")
+    job, oversampling = oversampled(cfg, job, "examples")
     tags = {
         "K": plan.size,
         "form": d.form,

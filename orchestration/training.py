@@ -41,7 +41,7 @@ from orchestration.progress import Progress
 from orchestration.runlog import RunLog
 from scenes.augment import mirror
 from scenes.schema import SceneSizes
-from scenes.shards import iter_batches
+from scenes.shards import Beside, iter_batches
 from scenes.stats import DataStats
 
 TARGET_KEYS = ("fut_xy", "fut_valid")
@@ -60,7 +60,9 @@ class TrainJob:
         seed: Initialisation and shuffling seed.
         epochs, batch_size, lr, warmup_steps, weight_decay, grad_clip, torch_threads: from
             `TrainConfig`.
-        train_paths: Example shards (gt) or distillation shards (distill).
+        train_paths: Example shards.
+        target_paths: Distillation target files (distill only): their rows, in order, are
+            `train_paths`' rows (`scenes.shards.Beside`).
         train_rows: Rows read per epoch, duplicates included (for the schedule's length).
         repeat: Rows of `train_paths` read twice per epoch (rare-trajectory oversampling).
         bootstrap: A multi-head model's heads each see their own resample of every batch
@@ -93,6 +95,7 @@ class TrainJob:
     val_examples: int
     eval_modes: int
     train_paths: list[str] = field(default_factory=list)
+    target_paths: list[str] = field(default_factory=list)
     repeat: dict[str, np.ndarray] = field(default_factory=dict)
     bootstrap: bool = True
     mirror: float = 0.0
@@ -105,16 +108,19 @@ class TrainJob:
 
 def _train_batches(job: TrainJob, epoch: int) -> Iterator[dict[str, torch.Tensor]]:
     ctx = ray.train.get_context()
-    keys = [*INPUT_KEYS, *TARGET_KEYS, *(TEACHER_KEYS if job.kind == "distill" else ())]
+    targets = None
+    if job.kind == "distill":
+        targets = Beside(job.train_paths, job.target_paths, list(TEACHER_KEYS))
     yield from iter_batches(
         job.train_paths,
         job.batch_size,
-        keys,
+        [*INPUT_KEYS, *TARGET_KEYS],
         seed=job.seed * 1000 + epoch,
         rank=ctx.get_world_rank(),
         world_size=ctx.get_world_size(),
         drop_last=True,
         repeat=job.repeat,
+        beside=targets,
     )
 
 

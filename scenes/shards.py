@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -150,6 +150,59 @@ def read_shard(path: str, columns: list[str] | None = None) -> dict[str, np.ndar
     return from_arrow(pq.read_table(p, columns=columns, filesystem=fs))
 
 
+def shard_rows(path: str) -> int:
+    """A shard's row count, read off its Parquet footer."""
+    fs, p = filesystem(path)
+    with fs.open_input_file(p) as f:
+        return pq.ParquetFile(f).metadata.num_rows
+
+
+# The column of files written about a split's rows (distillation targets) that says which shard
+# of the split a row belongs to (its index there).
+SHARD = "shard"
+
+
+class Beside:
+    """More columns of some shards' rows, kept in files of their own (a student's distillation
+    targets beside the train split's examples, which they are not copied into). Each row of
+    `files` names its shard (`SHARD`: its index in `shards`); read in the order of `files`, a
+    shard's rows come in the shard's own order, but the shards may be interleaved.
+
+    Args:
+        shards: The shards whose rows these are (paths, in order).
+        files: The files holding the columns, in order.
+        columns: The columns to read from `files`.
+
+    Raises:
+        ValueError: Naming the folder of `files`, if a shard has more or fewer rows there.
+    """
+
+    def __init__(self, shards: Sequence[str], files: Sequence[str], columns: list[str]) -> None:
+        self.files, self.columns = list(files), columns
+        index = [read_shard(f, [SHARD])[SHARD] for f in self.files]
+        shard = np.concatenate(index) if index else np.zeros(0, np.int64)
+        file = np.repeat(np.arange(len(index)), [len(i) for i in index])
+        at = np.concatenate([np.arange(len(i)) for i in index]) if index else file
+        folder = self.files[0].rsplit("/", 1)[0] if self.files else "(no files)"
+        self.where: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # shard -> (file, row in it)
+        for i, path in enumerate(shards):
+            mine = np.flatnonzero(shard == i)
+            if len(mine) != (n := shard_rows(path)):
+                raise ValueError(f"{folder}: {len(mine)} rows for the {n} rows of {path}")
+            self.where[path] = (file[mine], at[mine])
+
+    def rows(self, shard: str, n: int) -> dict[str, np.ndarray]:
+        """The columns of `shard`'s `n` rows, in its order."""
+        file, at = self.where[shard]
+        out: dict[str, np.ndarray] = {}
+        for f in np.unique(file):
+            part = read_shard(self.files[f], self.columns)
+            mine = np.flatnonzero(file == f)
+            for k, v in part.items():
+                out.setdefault(k, np.empty((n, *v.shape[1:]), v.dtype))[mine] = v[at[mine]]
+        return out
+
+
 def list_shards(folder: str) -> list[str]:
     """The `.parquet` files directly under `folder`, sorted, as paths/URIs like `folder`."""
     fs, p = filesystem(folder)
@@ -186,6 +239,7 @@ def iter_batches(
     world_size: int = 1,
     drop_last: bool = False,
     repeat: Mapping[str, np.ndarray] | None = None,
+    beside: Beside | None = None,
 ) -> Iterator[dict[str, torch.Tensor]]:
     """Streams collated torch batches from shard files, one shard in memory at a time.
 
@@ -202,6 +256,7 @@ def iter_batches(
         world_size: Number of data-parallel workers.
         drop_last: Drop the final short batch (keeps batch statistics steady in training).
         repeat: shard path -> row indices to read a second time.
+        beside: Columns of the same rows kept in other files, joined to each shard's rows.
     """
     rng = np.random.default_rng(seed) if seed is not None else None
     order = list(paths) if rng is None else [paths[i] for i in rng.permutation(len(paths))]
@@ -209,6 +264,8 @@ def iter_batches(
     for path in order:
         shard = read_shard(path, columns)
         idx = np.arange(len(next(iter(shard.values()))))
+        if beside is not None:
+            shard = {**shard, **beside.rows(path, len(idx))}
         if repeat and path in repeat:
             idx = np.concatenate([idx, np.asarray(repeat[path], dtype=np.int64)])
         if rng is not None:

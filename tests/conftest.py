@@ -163,6 +163,7 @@ def tiny_study(tmp_path_factory, mlflow_server) -> Iterator[TinyStudy]:
         "K=2",
         "preset=tiny",
         "model.num_modes=8",
+        "data.shard_size=100",  # several shards per split: rows are joined across them
         f"output={out}",
         f"mlflow.tracking_uri={mlflow_server}",
         "mlflow.experiment=dag-test",

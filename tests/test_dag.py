@@ -26,7 +26,7 @@ from orchestration.run import data_dir, run
 from orchestration.teachers import train_teachers
 from orchestration.tracking import EXPERIMENT_KIND, Tracker
 from orchestration.training import TEACHER_KEYS
-from scenes.shards import collate, list_shards, read_shard
+from scenes.shards import SHARD, collate, concat, list_shards, read_shard
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("local_ray")]
 REPO = Path(__file__).resolve().parents[1]
@@ -83,28 +83,28 @@ def test_every_stage_leaves_its_output(tiny_study):
     assert table.num_rows == main["rows"] > 0
     logits = np.stack(table.column("teacher_logits").to_numpy(zero_copy_only=False))
     assert logits.shape == (main["rows"], cfg.ensemble.num_modes)
-    assert set(TEACHER_KEYS) <= set(table.column_names)
-    assert "fut_heading" in table.column_names  # what the students' oversampling classifies by
-    # two Ray Data passes (one per M_T) built the four sets: each set's rows hold its own
-    # ensemble's targets, as the ensemble of its teachers computes them in this process, and
-    # its files in name order hold the train split's rows in their order (so the students are
-    # reproducible)
+    # the targets alone, each naming its row's shard: the students read the examples from the
+    # train shards and join these to them
+    assert set(table.column_names) == {*TEACHER_KEYS, SHARD}
+    # two Ray Data passes (one per M_T) built the four sets: each set holds one row of targets
+    # for every row of every train shard, a shard's rows in its order, the targets its teachers'
+    # ensemble computes in this process from that row
     train = sorted(manifest.parent.glob("train/shard-*.parquet"))
-    order = np.concatenate([read_shard(str(p), ["hist_xy"])["hist_xy"] for p in train])
+    assert len(train) == 3  # 288 rows in shards of 100
+    examples = [read_shard(str(p)) for p in train]
+    sizes = [len(e["hist_xy"]) for e in examples]
+    inputs = {k: v for k, v in collate(concat(examples)).items() if k in INPUT_KEYS}
     for t in {t["key"]: t for t in targets.values()}.values():
-        files = list_shards(t["folder"])
-        got = np.concatenate([read_shard(f, ["hist_xy"])["hist_xy"] for f in files])
-        np.testing.assert_array_equal(got, order)
-        rows = read_shard(files[0])
-        assert len(rows["teacher_logits"]) > 0
+        got = concat([read_shard(f) for f in list_shards(t["folder"])])
+        got = {k: v[np.argsort(got[SHARD], kind="stable")] for k, v in got.items()}
+        np.testing.assert_array_equal(got[SHARD], np.repeat(np.arange(len(sizes)), sizes))
         e = replace(cfg.ensemble, **{k: t["ensemble"][k] for k in ("tau", "num_modes", "weights")})
         members = [m for m in done["teachers"] if m.key in t["teachers"]]
         teachers = Ensemble(load_models([m.checkpoint for m in members]), e.tau, e.weights or None)
         with torch.no_grad():
-            inputs = {k: v for k, v in collate(rows).items() if k in INPUT_KEYS}
             want = reduce_modes(teachers(inputs), e.num_modes, e.reduction())
         for key, value in zip(TEACHER_KEYS, (want.logits, want.mean, want.log_std), strict=True):
-            np.testing.assert_allclose(rows[key], value.numpy(), atol=1e-4, err_msg=key)
+            np.testing.assert_allclose(got[key], value.numpy(), atol=1e-4, err_msg=key)
     # 5. evaluate: finite metrics for every model and reading, rel-FLOPs
     res = done["results"]
     trained = {"teacher#0", "teacher#1", "baseline#0", "baseline#1", *STUDENTS}

@@ -9,6 +9,8 @@ import torch
 
 from scenes import schema
 from scenes.shards import (
+    SHARD,
+    Beside,
     ShardWriter,
     collate,
     from_arrow,
@@ -147,3 +149,31 @@ def test_iter_batches_covers_every_row_once_and_splits_by_rank(tmp_path):
     assert not set(parts[0].tolist()) & set(parts[1].tolist())
     dropped = list(iter_batches(paths, 4, ["agent_size"], seed=3, drop_last=True))
     assert all(len(t["agent_size"]) == 4 for t in dropped)
+
+
+def test_beside_joins_each_row_to_its_own_columns_across_interleaved_shards(tmp_path):
+    # examples in shards of 6 rows; their other columns, each row naming its shard, in files
+    # of other sizes where the shards come in another order and interleave (and one file is
+    # empty): every row, shuffled and oversampled, meets its own
+    w = ShardWriter(str(tmp_path / "examples"), shard_size=6)
+    b = batch(17)
+    b["agent_size"][:, 0] = np.arange(17)
+    w.add(b)
+    paths = [s["path"] for s in w.close()]
+    order = np.array([12, 13, 6, 14, 7, 8, 0, 1, 2, 15, 16, 9, 10, 11, 3, 4, 5])
+    tags = {"tag": order.astype(np.float32) * 10, SHARD: order // 6}
+    files = []
+    for i, (lo, hi) in enumerate([(0, 5), (5, 5), (5, 12), (12, 17)]):
+        files.append(str(tmp_path / "tags" / f"part-{i}.parquet"))
+        write_shard({k: v[lo:hi] for k, v in tags.items()}, files[-1])
+    beside = Beside(paths, files, ["tag"])
+    repeat = {paths[1]: np.array([0, 5])}
+    got = list(iter_batches(paths, 5, ["agent_size"], seed=2, repeat=repeat, beside=beside))
+    ids = torch.cat([t["agent_size"][:, 0] for t in got])
+    np.testing.assert_array_equal(torch.cat([t["tag"] for t in got]), ids * 10)
+    assert sorted(ids.long().tolist()) == sorted([*range(17), 6, 11])
+    # a shard with a row too few or too many names the folder
+    with pytest.raises(ValueError, match=r"tags: 3 rows for the 6 rows of .*shard-00000"):
+        Beside(paths, files[:3], ["tag"])  # the last file holds rows 3-5 of shard 0
+    with pytest.raises(ValueError, match=r"tags: 9 rows for the 6 rows of .*shard-00000"):
+        Beside(paths, [*files, files[3]], ["tag"])
