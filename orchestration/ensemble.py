@@ -84,7 +84,8 @@ class EnsembleActor:
     Args:
         teachers: Checkpoints of every teacher a set uses; a set of size k uses the first k.
         sets: (key, size, ensemble settings) per target set.
-        shards: The split's shard paths, in order (their names differ).
+        shards: The split's shard paths, in order; their file names are distinct, so the name
+            in a row's `path` gives its shard's index.
         gpu: Run on CUDA where there is one.
         threads: torch intra-op threads.
     """

@@ -61,8 +61,8 @@ class TrainJob:
         epochs, batch_size, lr, warmup_steps, weight_decay, grad_clip, torch_threads: from
             `TrainConfig`.
         train_paths: Example shards.
-        target_paths: Distillation target files (distill only): their rows, in order, are
-            `train_paths`' rows (`scenes.shards.Beside`).
+        target_paths: Distillation target files (distill only), joined to `train_paths`' rows
+            by the shard each row names (`scenes.shards.Beside`).
         train_rows: Rows read per epoch, duplicates included (for the schedule's length).
         repeat: Rows of `train_paths` read twice per epoch (rare-trajectory oversampling).
         bootstrap: A multi-head model's heads each see their own resample of every batch
@@ -106,11 +106,10 @@ class TrainJob:
     fail_epoch: int = -1
 
 
-def _train_batches(job: TrainJob, epoch: int) -> Iterator[dict[str, torch.Tensor]]:
+def _train_batches(
+    job: TrainJob, epoch: int, targets: Beside | None
+) -> Iterator[dict[str, torch.Tensor]]:
     ctx = ray.train.get_context()
-    targets = None
-    if job.kind == "distill":
-        targets = Beside(job.train_paths, job.target_paths, list(TEACHER_KEYS))
     yield from iter_batches(
         job.train_paths,
         job.batch_size,
@@ -278,6 +277,10 @@ def _train(job: TrainJob, index: int, resume: _Resume | None) -> None:
     if rank == 0 and job.run is not None:
         job.run.started()
         job.run.log_params({"train_steps": total_steps})
+    # a student's targets, indexed once: which file holds each train row's
+    targets = None
+    if job.kind == "distill":
+        targets = Beside(job.train_paths, job.target_paths, list(TEACHER_KEYS))
     for epoch in range(start, job.epochs):
         if job.fail_marker and epoch == job.fail_epoch and not os.path.exists(job.fail_marker):
             Path(job.fail_marker).write_text(f"worker died during epoch {epoch}\n")
@@ -290,7 +293,7 @@ def _train(job: TrainJob, index: int, resume: _Resume | None) -> None:
         # draws what it drew the first time)
         resample = torch.Generator().manual_seed((job.seed * 1000 + epoch) * 1000 + rank)
         flips = mirror_stream(job.seed, epoch, rank)
-        for batch in _train_batches(job, epoch):
+        for batch in _train_batches(job, epoch, targets):
             batch = {k: v.to(device) for k, v in mirrored(batch, job.mirror, flips).items()}
             loss = _loss(model, batch, job, resample)
             total += step(model, loss, opt, schedule, job.grad_clip)

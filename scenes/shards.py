@@ -179,10 +179,12 @@ class Beside:
 
     def __init__(self, shards: Sequence[str], files: Sequence[str], columns: list[str]) -> None:
         self.files, self.columns = list(files), columns
-        index = [read_shard(f, [SHARD])[SHARD] for f in self.files]
-        shard = np.concatenate(index) if index else np.zeros(0, np.int64)
-        file = np.repeat(np.arange(len(index)), [len(i) for i in index])
-        at = np.concatenate([np.arange(len(i)) for i in index]) if index else file
+        # every row of `files`: its shard, its file, its row in that file
+        parts = [read_shard(f, [SHARD])[SHARD] for f in self.files]
+        sizes = [len(p) for p in parts]
+        shard = np.concatenate([np.zeros(0, np.int64), *parts])
+        file = np.repeat(np.arange(len(sizes)), sizes)
+        at = np.concatenate([np.zeros(0, np.int64), *map(np.arange, sizes)])
         folder = self.files[0].rsplit("/", 1)[0] if self.files else "(no files)"
         self.where: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # shard -> (file, row in it)
         for i, path in enumerate(shards):
