@@ -140,6 +140,8 @@ def test_the_min_ade_of_an_export_is_scored_as_evaluate_scores(tmp_path, num_mod
     check = export_checked("m#0", m, val, out, 1e-4, min_ade_scorer(cfg), expected)
     assert check.scores["eager"] == pytest.approx(expected, abs=1e-6)
     assert sorted(p.name for p in out.iterdir()) == ["m-0.onnx", "m-0.pt2"]
+    if num_modes != cfg.eval.num_modes:
+        return  # the refusal below does not depend on the modes: one export of it is enough
     # A wrong expectation is refused, and the files stay as they were (a second export).
     with pytest.raises(ExportError, match=r"is not results\.csv's"):
         export_checked("m#0", m, val, out, 1e-4, min_ade_scorer(cfg), expected + 1.0)

@@ -68,8 +68,12 @@ def test_loo_two_scenes_end_to_end(small_eth_ucy, tmp_path):
             f"output={tmp_path / 'out'}",
         ]
     )
-    try:
+    try:  # one Ray session for both calls: the test split's needs no other
         done = loo(cfg)
+        # the test split, read once: only evaluation reruns, on other examples, other files
+        # (one scene is enough to see it; each scene's evaluation costs a Ray Data pass)
+        scaling = replace(cfg.scaling, scenes=["eth"])
+        test = loo(replace(cfg, eval=replace(cfg.eval, split="test"), scaling=scaling))
     finally:
         ray.shutdown()
     assert set(done["per_scene"]) == {"eth", "zara1"}
@@ -85,13 +89,6 @@ def test_loo_two_scenes_end_to_end(small_eth_ucy, tmp_path):
     for scene in ("eth", "zara1"):
         assert (tmp_path / "out" / scene / "results" / "results.md").is_file()
 
-    # the test split, read once: only evaluation reruns, on other examples, other files (one
-    # scene is enough to see it; each scene's evaluation costs a Ray Data pass)
-    scaling = replace(cfg.scaling, scenes=["eth"])
-    try:
-        test = loo(replace(cfg, eval=replace(cfg.eval, split="test"), scaling=scaling))
-    finally:
-        ray.shutdown()
     assert test["per_scene"]["eth"]["teacher"] != done["per_scene"]["eth"]["teacher"]
     assert (tmp_path / "out" / "results" / "loo-test.md").is_file()
     assert (tmp_path / "out" / "eth" / "results-test" / "results.md").is_file()
