@@ -1,9 +1,12 @@
 """`fanout.map_split`: a split's rows through an actor pool, each once, with its shard's path."""
 
+import os
+
 import numpy as np
 import pytest
+from ray.util.state import list_actors
 
-from orchestration.fanout import map_split
+from orchestration.fanout import FOOTER_ACTORS, footer_actors, map_split, with_footer_actors
 from scenes import schema
 from scenes.shards import ShardWriter
 
@@ -30,6 +33,7 @@ def test_every_row_once_with_its_shards_path(tmp_path):
     writer.add(b)
     shards = writer.close()
     split = {"shards": shards, "examples": 130}
+    before = footer_readers()
     ds = map_split(
         split, ["hist_xy"], Tag, {"offset": 0.5}, actors=2, cpus_per_actor=0.5, batch_size=16,
         with_paths=True,
@@ -40,3 +44,23 @@ def test_every_row_once_with_its_shards_path(tmp_path):
     for r in rows:
         shard = int(r["x"]) // 40
         assert str(r["path"]).endswith(shards[shard]["path"].lstrip("/")), (r, shard)
+    # 4 files: one footer-reading actor for the read, not Ray's 8, and the setting is not left
+    assert len(shards) == 4 and footer_readers() - before == 1
+    assert FOOTER_ACTORS not in os.environ
+
+
+def footer_readers() -> int:
+    """Footer-reading actors this Ray session has started, dead or alive."""
+    return sum("FooterReader" in a.class_name for a in list_actors(limit=10_000))
+
+
+def test_footer_actors_are_one_per_ten_files_at_most_eight_and_a_users_setting_wins(monkeypatch):
+    assert [footer_actors(n) for n in (1, 10, 11, 35, 80, 5000)] == [1, 1, 2, 4, 8, 8]
+    monkeypatch.delenv(FOOTER_ACTORS, raising=False)
+    with with_footer_actors(25):
+        assert os.environ[FOOTER_ACTORS] == "3"
+    assert FOOTER_ACTORS not in os.environ
+    monkeypatch.setenv(FOOTER_ACTORS, "5")
+    with with_footer_actors(25):
+        assert os.environ[FOOTER_ACTORS] == "5"
+    assert os.environ[FOOTER_ACTORS] == "5"
