@@ -10,6 +10,7 @@ loading one fails with a one-line error naming the file instead of giving wrong 
 
 from __future__ import annotations
 
+import io
 import json
 import tempfile
 from dataclasses import asdict
@@ -71,6 +72,7 @@ def save(folder: str, model: nn.Module, train_state: dict[str, Any] | None = Non
         with tempfile.TemporaryDirectory() as tmp:
             save(tmp, model, train_state)
             fs, path = filesystem(folder)
+            fs.create_dir(path, recursive=True)  # a no-op on object storage; file:// needs it
             pafs.copy_files(tmp, path, destination_filesystem=fs)
         return
     model = getattr(model, "module", model)
@@ -109,13 +111,17 @@ def spec(folder: str) -> dict[str, Any]:
 
 
 def load(folder: str, device: str | torch.device = "cpu") -> nn.Module:
-    """Rebuilds the model from `model.json` and loads its weights, in eval mode.
+    """Rebuilds the model from `model.json` and loads its weights, in eval mode; `folder` is a
+    local path or a URI.
 
     Raises:
         CheckpointError: see `spec`.
     """
     s = spec(folder)
     model = _BUILD[s["kind"]](s["args"])
-    state = torch.load(Path(folder) / "model.pt", weights_only=True, map_location=device)
+    fs, path = filesystem(f"{folder.rstrip('/')}/model.pt")
+    with fs.open_input_file(path) as f:  # read whole: torch.load needs a seekable file
+        weights = io.BytesIO(f.read())
+    state = torch.load(weights, weights_only=True, map_location=device)
     model.load_state_dict(state)
     return model.to(device).eval()

@@ -19,11 +19,9 @@ size, K and the sets, not on the data.
 from __future__ import annotations
 
 from dataclasses import asdict
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import ray
-import ray.train
 import torch
 
 from models.aggregate import aggregate, endpoint_nms
@@ -33,9 +31,11 @@ from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration import checkpoints
 from orchestration.config import EnsembleConfig, Reduction, fingerprint
 from orchestration.fanout import map_split
-from orchestration.trainers import Trained
-from orchestration.training import TEACHER_KEYS
-from scenes.shards import SHARD, collate, filesystem, read_json, write_json
+from scenes.shards import SHARD, TEACHER_KEYS, collate, filesystem, read_json, write_json
+
+# Only for annotations: an actor's process imports this module, and no trainer (nor MLflow).
+if TYPE_CHECKING:
+    from orchestration.trainers import Trained
 
 # Knobs of how the stage runs, not of what it computes.
 _NOT_RESULT = ("actors", "cpus_per_actor", "gpus_per_actor", "batch_size")
@@ -69,12 +69,8 @@ def reduce_modes(mixture: TrajectoryMixture, num_modes: int, how: Reduction) -> 
 
 
 def load_models(paths: list[str], device: str = "cpu") -> list[Wayformer]:
-    """Loads checkpoints (local folders or URIs) once, copying remote ones to a temp folder."""
-    models = []
-    for path in paths:
-        with ray.train.Checkpoint(path).as_directory() as folder:
-            models.append(checkpoints.load(folder, device))
-    return models
+    """Loads checkpoints (local folders or URIs), each once."""
+    return [checkpoints.load(path, device) for path in paths]
 
 
 class EnsembleActor:

@@ -14,7 +14,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from functools import partial
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -31,8 +31,11 @@ from orchestration.config import Config, ConfigError, Reduction
 from orchestration.ensemble import load_models, reduce_modes
 from orchestration.fanout import map_split
 from orchestration.study import Reading
-from orchestration.trainers import Trained
 from scenes.shards import collate, read_shard
+
+# Only for annotations: an actor's process imports this module, and no trainer (nor MLflow).
+if TYPE_CHECKING:
+    from orchestration.trainers import Trained
 
 # What scoring reads beyond the model inputs: the future, and other agents' futures for overlap.
 _EVAL_KEYS = (

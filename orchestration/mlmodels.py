@@ -25,7 +25,6 @@ from pathlib import Path
 
 import mlflow.pytorch
 import numpy as np
-import ray.train
 import torch
 from mlflow.entities import LoggedModelOutput, LoggedModelStatus
 from mlflow.exceptions import MlflowException
@@ -69,8 +68,7 @@ def log_model(
     Returns:
         The logged model's URI (`models:/<model id>`).
     """
-    with ray.train.Checkpoint(checkpoint).as_directory() as folder:
-        model = checkpoints.load(folder)
+    model = checkpoints.load(checkpoint)
     with torch.no_grad():
         out = model({k: torch.from_numpy(v) for k, v in inputs.items()})
     outputs = {"logits": out.logits, "mean": out.mean, "log_std": out.log_std}

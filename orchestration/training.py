@@ -41,11 +41,10 @@ from orchestration.progress import Progress
 from orchestration.runlog import RunLog
 from scenes.augment import mirror
 from scenes.schema import SceneSizes
-from scenes.shards import Beside, iter_batches
+from scenes.shards import TEACHER_KEYS, Beside, iter_batches
 from scenes.stats import DataStats
 
 TARGET_KEYS = ("fut_xy", "fut_valid")
-TEACHER_KEYS = ("teacher_logits", "teacher_mean", "teacher_log_std")
 
 
 @dataclass

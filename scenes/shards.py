@@ -160,6 +160,8 @@ def shard_rows(path: str) -> int:
 # The column of files written about a split's rows (distillation targets) that says which shard
 # of the split a row belongs to (its index there).
 SHARD = "shard"
+# Their mixture columns: the teachers' aggregated logits, means and log stds, row by row.
+TEACHER_KEYS = ("teacher_logits", "teacher_mean", "teacher_log_std")
 
 
 class Beside:

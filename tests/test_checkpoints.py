@@ -29,11 +29,13 @@ def _models() -> dict[str, torch.nn.Module]:
     }
 
 
+@pytest.mark.parametrize("uri", [False, True], ids=["path", "uri"])
 @pytest.mark.parametrize("kind", sorted(_models()))
-def test_every_kind_round_trips(kind: str, tmp_path: Path) -> None:
+def test_every_kind_round_trips(kind: str, uri: bool, tmp_path: Path) -> None:
     model = _models()[kind].eval()
-    checkpoints.save(str(tmp_path), model)
-    loaded = checkpoints.load(str(tmp_path))
+    folder = f"file://{tmp_path}/ck" if uri else str(tmp_path)  # a URI as object storage's
+    checkpoints.save(folder, model)
+    loaded = checkpoints.load(folder)
     assert type(loaded) is type(model)
     batch = random_batch(S, 4, seed=1)
     with torch.no_grad():

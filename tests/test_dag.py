@@ -25,8 +25,7 @@ from orchestration.prepare import prepare
 from orchestration.run import data_dir, run
 from orchestration.teachers import train_teachers
 from orchestration.tracking import EXPERIMENT_KIND, Tracker
-from orchestration.training import TEACHER_KEYS
-from scenes.shards import SHARD, collate, concat, list_shards, read_shard
+from scenes.shards import SHARD, TEACHER_KEYS, collate, concat, list_shards, read_shard
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.usefixtures("local_ray")]
 REPO = Path(__file__).resolve().parents[1]

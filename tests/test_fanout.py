@@ -1,6 +1,9 @@
 """`fanout.map_split`: a split's rows through an actor pool, each once, with its shard's path."""
 
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +13,7 @@ from orchestration.fanout import FOOTER_ACTORS, footer_actors, map_split, with_f
 from scenes import schema
 from scenes.shards import ShardWriter
 
+REPO = Path(__file__).resolve().parents[1]
 SIZES = schema.SceneSizes(
     history=4, future=6, max_agents=3, max_polylines=5, points_per_polyline=4, max_lights=2
 )
@@ -64,3 +68,13 @@ def test_footer_actors_are_one_per_ten_files_at_most_eight_and_a_users_setting_w
     with with_footer_actors(25):
         assert os.environ[FOOTER_ACTORS] == "5"
     assert os.environ[FOOTER_ACTORS] == "5"
+
+
+@pytest.mark.parametrize("module", ["orchestration.ensemble", "orchestration.evaluate"])
+def test_a_pass_actors_process_imports_neither_mlflow_nor_ray_train(module: str) -> None:
+    # a pass's actor class is pickled by reference: its process imports the stage's module
+    heavy = "('mlflow', 'ray.train')"
+    code = f"import sys, {module}; print([m for m in {heavy} if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
