@@ -112,13 +112,13 @@ def write(name: str, model: nn.Module, example: Mapping[str, torch.Tensor], fold
         raise ExportError(f"{name}: torch.export failed: {_first_line(err)}") from err
     file = str(folder / file_name(name))  # not Path.with_suffix: names hold dots (wvar=0.5)
     torch.export.save(program, f"{file}.pt2")
-    try:
+    try:  # from the captured program: a second capture costs a third of the export's time
         onnx = torch.onnx.export(
-            module,
+            program,
             args,
             input_names=list(INPUT_KEYS),
             output_names=list(OUTPUTS),
-            dynamic_shapes=_dynamic_batch(),
+            dynamic_shapes=_dynamic_batch(),  # names the batch axis, as the capture's
             dynamo=True,
             verbose=False,
         )

@@ -48,7 +48,7 @@ def test_exports_reproduce_the_eager_model_with_named_inputs_and_a_dynamic_batch
     assert [i.name for i in session.get_inputs()] == list(INPUT_KEYS)
     assert [o.name for o in session.get_outputs()] == list(OUTPUTS)
     for tensor in (*session.get_inputs(), *session.get_outputs()):
-        assert isinstance(tensor.shape[0], str)  # symbolic: any batch size
+        assert tensor.shape[0] == "batch"  # symbolic, one axis for all: any batch size
     check = compare(runtimes(m, tmp_path, "tiny")(1), val, min_ade_scorer(load()))
     assert check.examples == 16 + 1 + 33
     assert set(check.gaps) == {"torch.export", "onnxruntime"}
