@@ -112,7 +112,7 @@ def write(name: str, model: nn.Module, example: Mapping[str, torch.Tensor], fold
         raise ExportError(f"{name}: torch.export failed: {_first_line(err)}") from err
     file = str(folder / file_name(name))  # not Path.with_suffix: names hold dots (wvar=0.5)
     torch.export.save(program, f"{file}.pt2")
-    try:  # from the captured program: a second capture costs a third of the export's time
+    try:  # from the captured program: a second capture cost 20-40% of a tiny model's export
         onnx = torch.onnx.export(
             program,
             args,
