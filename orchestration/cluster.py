@@ -4,13 +4,13 @@ Two things went wrong with a plain `ray.init(num_cpus=..., include_dashboard=Fal
 
 - Without an address, `ray.init` joins the cluster of the last `ray start` on this machine
   instead of starting one; `address="local"` always starts our own.
-- Ray Train V2 gives every trainer a detached `PlacementGroupCleaner` that asks the state API
-  (served by the dashboard's HTTP server) every second whether the trainer's controller is
-  still alive. With the dashboard off, that server is disabled but the instance still records
-  the default `127.0.0.1:8265` as its address: the cleaner's queries fail (one warning per
-  second per trainer), or, when another Ray instance on the machine has its dashboard on 8265,
-  they reach that instance, do not find the controller, and the cleaner removes the placement
-  group of a trainer that is running (its worker dies and the run restarts from a checkpoint).
+- Ray's state API is served by the dashboard's HTTP server. With the dashboard off, that server
+  is disabled but the instance still records the default `127.0.0.1:8265` as its address, so a
+  state query fails, or reaches another Ray instance of the machine whose dashboard is on 8265.
+  Ray Train V2's `PlacementGroupCleaner` asked every second whether its trainer's controller was
+  alive, did not find it on the other instance and removed the placement group of a trainer
+  that was running (our trainers start no cleaner now, `trainers.ShardTrainer`; Ray Data's
+  hanging-task detector and the tests still ask the state API).
   So a local instance runs its dashboard on a free port of 127.0.0.1, and every worker is told
   that address (`RAY_API_SERVER_ADDRESS`), so no lookup guesses between instances.
 

@@ -34,6 +34,9 @@ import ray
 import ray.train
 from ray.train.torch import TorchTrainer
 from ray.train.v2._internal.callbacks.datasets import DatasetsCallback
+from ray.train.v2._internal.callbacks.placement_group_callback import (
+    PlacementGroupCleanerCallback,
+)
 
 from models.presets import PRESETS, WayformerConfig
 from models.wayformer import Wayformer
@@ -154,14 +157,24 @@ class _Pending:
 
 
 class ShardTrainer(TorchTrainer):
-    """A `TorchTrainer` whose workers read their own shards from storage, so without Ray Data's
-    part: Train V2 starts a `DatasetManager` actor for every run, datasets or not (a process and
-    ~3 CPU-seconds per worker group on this machine, where two starting trainers share 2 cores;
-    `benchmarks/bench_trainer_overhead.py`). `test_dag` checks that no such actor starts."""
+    """A `TorchTrainer` without two helper actors Train V2 starts for every run, each a process
+    that two starting trainers share 2 cores with (`benchmarks/bench_trainer_overhead.py`):
+
+    - Ray Data's `DatasetManager` (~3 CPU-seconds per worker group): our workers read their own
+      shards from storage, so it has nothing to manage;
+    - the `PlacementGroupCleaner` (~2.5 CPU-seconds and ~2 s of a fit's wall here, and a query
+      of Ray's state API every second while it runs): a detached actor that removes the
+      placement group of a controller that dies while its job's driver lives on (Ray ties a
+      placement group to the job's driver, ray-project/ray#58515: Tune, or validation tasks
+      with groups of their own). Our controllers are the driver's own; one that dies raises in
+      `fit`, the job fails, and its driver's exit frees the groups.
+
+    `test_dag` checks that neither actor starts."""
 
     def _create_default_callbacks(self) -> list:
         callbacks = super()._create_default_callbacks()
-        return [c for c in callbacks if not isinstance(c, DatasetsCallback)]
+        dropped = (DatasetsCallback, PlacementGroupCleanerCallback)
+        return [c for c in callbacks if not isinstance(c, dropped)]
 
 
 class _Drain:

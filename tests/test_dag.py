@@ -313,9 +313,11 @@ def test_worker_death_restores_from_last_checkpoint(tmp_path):
     first = torch.load(Path(teachers[0].checkpoint) / "model.pt", weights_only=True)
     second = torch.load(Path(teachers[1].checkpoint) / "model.pt", weights_only=True)
     assert any(not torch.equal(first[k], second[k]) for k in first)  # two models, not one
-    # our trainers start no Ray Data actor (their workers read the shards from storage)
+    # our trainers start no Ray Data actor (their workers read the shards from storage) and no
+    # placement-group cleaner (the driver owns the controllers)
     classes = {a.class_name for a in list_actors(limit=10_000)}
-    assert "RayTrainWorker" in classes and "DatasetManager" not in classes
+    assert "RayTrainWorker" in classes
+    assert not classes & {"DatasetManager", "PlacementGroupCleaner"}
 
 
 @pytest.mark.parametrize(
