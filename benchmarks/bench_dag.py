@@ -13,7 +13,11 @@
    which more actors cannot share;
 4. the share of wall time that is Ray start-up and per-run overhead: Ray start, and the time
    outside the models' epochs (worker-group start, teardown) for sequential single-model
-   trainers and for the queues.
+   trainers and for the queues;
+5. how busy the machine is while 2 teachers train: the CPU seconds of every Ray process over
+   each pair's runs (read from /proc), and the parallel run's wall against that CPU spread over
+   the 2 cores, its floor on this machine: a parallel run at its floor cannot go faster but by
+   spending less CPU.
 
     python -m benchmarks.bench_dag [--scenes 300] [--epochs 2] [--pairs 2] [--ensemble-scenes 2000]
 """
@@ -32,6 +36,7 @@ os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.1")
 
 import ray
 
+from benchmarks.ray_cpu import cpu_during
 from orchestration import cluster
 from orchestration.config import RayConfig, load
 from orchestration.ensemble import build_targets
@@ -61,6 +66,12 @@ def _timed(fit, launches):
     t0 = time.perf_counter()
     done = fit(launches)
     return time.perf_counter() - t0, done
+
+
+def _timed_cpu(fit, launches):
+    """Wall seconds, the trained teachers, and the CPU seconds of every Ray process."""
+    wall, done, cpu = cpu_during(lambda: fit(launches))
+    return wall, done, sum(cpu.values())
 
 
 def _outside(wall: float, done, slots: int) -> float:
@@ -102,11 +113,11 @@ def main() -> None:
 
         queued(_launches(cfg, manifest, [0], "warm-up"))
         fits = {"seq": one_by_one, "par": queued}
-        pairs = []  # per pair: mode -> (wall seconds, the trained teachers)
+        pairs = []  # per pair: mode -> (wall seconds, the trained teachers, CPU seconds)
         for i in range(args.pairs):
             order = ("seq", "par") if i % 2 == 0 else ("par", "seq")
             pairs.append(
-                {m: _timed(fits[m], _launches(cfg, manifest, [0, 1], f"{m}{i}")) for m in order}
+                {m: _timed_cpu(fits[m], _launches(cfg, manifest, [0, 1], f"{m}{i}")) for m in order}
             )
         par = pairs[-1]["par"][1]  # teachers for the ensemble rows
         ref4_s, _ = _timed(per_model, _launches(cfg, manifest, [0, 1, 2, 3], "ref4"))
@@ -129,14 +140,27 @@ def main() -> None:
         print("| measurement | seconds | ratio |")
         print("|---|---|---|")
         for i, pair in enumerate(pairs, 1):
-            seq_s, par_s = pair["seq"][0], pair["par"][0]
+            (seq_s, _, seq_cpu), (par_s, _, par_cpu) = pair["seq"], pair["par"]
             print(f"| pair {i}: 2 teachers one after the other | {seq_s:.1f} | |")
             print(
                 f"| pair {i}: 2 teachers in parallel | {par_s:.1f} | {seq_s / par_s:.2f}x faster |"
             )
+            print(
+                f"| pair {i}: CPU s of every process, one after the other / parallel | "
+                f"{seq_cpu:.1f} / {par_cpu:.1f} | |"
+            )
+            print(
+                f"| pair {i}: parallel wall / (its CPU / 2 cores) | | "
+                f"{par_s / (par_cpu / 2):.2f} (1 = both cores busy throughout) |"
+            )
         total = {m: sum(pair[m][0] for pair in pairs) for m in fits}
+        cpu = {m: sum(pair[m][2] for pair in pairs) for m in fits}
         print(
             f"| 2 teachers in parallel, all pairs | | {total['seq'] / total['par']:.2f}x faster |"
+        )
+        print(
+            f"| the most this CPU allows: one after the other / (parallel CPU / 2 cores) | | "
+            f"{total['seq'] / (cpu['par'] / 2):.2f}x |"
         )
         print(f"| 4 teachers, a trainer per model, 2 at a time (before) | {ref4_s:.1f} | |")
         print(f"| 4 teachers, one queue per slot | {q4_s:.1f} | {ref4_s / q4_s:.2f}x faster |")
@@ -149,7 +173,7 @@ def main() -> None:
         print(f"| Ray start-up | {ray_start:.1f} | |")
         print(
             f"| sequential teachers: time outside their epochs | | "
-            f"{_outside(*pairs[-1]['seq'], 1):.0%} of their wall time |"
+            f"{_outside(*pairs[-1]['seq'][:2], 1):.0%} of their wall time |"
         )
         print(
             f"| 4 teachers in 2 queues: time outside their epochs | | "
