@@ -18,6 +18,13 @@ ensemble, M_T modes), so their values share one unit and `w_gt` means the same i
   addition); at w_var = 1 the loss is minimal exactly when the student equals the teacher.
 
 In all forms w_var scales the teacher's variances only; the student's density is its own.
+
+`student_tau` (our option, after Hinton et al. 2015, whom the paper follows for tempering the
+teachers): inside L_DistillNLL the student's mixing weights are tempered by the targets' tau too,
+and the student is read untempered. Its own weights then learn the teachers' sharpness (tempered
+by tau, they match the tempered targets), while its modes learn the targets' diversity; the GT
+term sees the untempered student either way. 1: the student matches the tempered targets' weights
+as they are.
 """
 
 from __future__ import annotations
@@ -43,12 +50,15 @@ class DistillConfig:
         w_var: Scale of the teacher variances (>= 0); the paper's main runs use 0.5.
         num_samples: S for the sampled form.
         w_gt: Weight of the ground-truth loss (paper: 0.4).
+        student_tau: Temperature of the student's mixing weights inside L_DistillNLL (> 0);
+            1 leaves them as they are.
     """
 
     form: str = "mean"
     w_var: float = 0.5
     num_samples: int = 16
     w_gt: float = 0.4
+    student_tau: float = 1.0
 
     def __post_init__(self) -> None:
         if self.form not in FORMS:
@@ -59,6 +69,8 @@ class DistillConfig:
             raise ValueError(f"num_samples: must be >= 1, got {self.num_samples}")
         if not self.w_gt >= 0:
             raise ValueError(f"w_gt: must be >= 0, got {self.w_gt}")
+        if not self.student_tau > 0:
+            raise ValueError(f"student_tau: must be > 0, got {self.student_tau}")
 
 
 def _check(student: TrajectoryMixture, teacher: TrajectoryMixture, w_var: float) -> None:
@@ -179,11 +191,13 @@ def total_loss(
     config: DistillConfig,
     generator: torch.Generator | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Paper eq. 7, `L_total = L_DistillNLL + w_gt * L_gt`.
+    """Paper eq. 7, `L_total = L_DistillNLL + w_gt * L_gt`, the distillation term on the student
+    tempered by `config.student_tau`.
 
     Returns:
         Scalars: `loss` (to minimise), and its parts `distill` and `gt` (for logging).
     """
-    distill = distill_nll(student, teacher, config, generator)
+    tempered = student if config.student_tau == 1 else student.with_temperature(config.student_tau)
+    distill = distill_nll(tempered, teacher, config, generator)
     gt = groundtruth_loss(student, fut_xy, fut_valid)
     return {"loss": distill + config.w_gt * gt, "distill": distill, "gt": gt}

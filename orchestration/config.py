@@ -198,6 +198,9 @@ class DistillConfig:
     num_samples: int = 16  # S, for the sampled form
     from_sizes: list[int] = field(default_factory=list)  # students from the first k teachers;
     # empty: [K]. 1 is self-distillation from teacher 0.
+    temper_student: bool = True  # temper the student's weights by the targets' tau inside
+    # L_DistillNLL, and read it untempered (Hinton et al. 2015; losses/distill.py). false: the
+    # student matches the tempered weights as they are (every student before stop 30)
 
 
 @dataclass

@@ -26,6 +26,8 @@ def _launch(
     cfg: Config, manifest: dict[str, Any], plan: StudentPlan, targets: dict[str, Any]
 ) -> Launch:
     d = plan.distill
+    # temper_student is in the key only when on: students trained without it keep their keys
+    unkeyed = {"from_sizes"} | ({"temper_student"} if not d.temper_student else set())
     key = train_key(
         cfg,
         "student",
@@ -33,9 +35,15 @@ def _launch(
         plan.model,
         plan.seed,
         targets=targets["key"],
-        distill={k: v for k, v in asdict(d).items() if k != "from_sizes"},
+        distill={k: v for k, v in asdict(d).items() if k not in unkeyed},
     )
-    loss = LossConfig(form=d.form, w_var=d.w_var, num_samples=d.num_samples, w_gt=d.w_gt)
+    loss = LossConfig(
+        form=d.form,
+        w_var=d.w_var,
+        num_samples=d.num_samples,
+        w_gt=d.w_gt,
+        student_tau=plan.ensemble.tau if d.temper_student else 1.0,
+    )
     folder = targets["folder"]
     # the train split's examples, with the targets beside them: a student sees its batches in
     # the order of the baseline of its seed
@@ -62,7 +70,7 @@ def _launch(
         job,
         "student",
         tags,
-        params={"w_gt": d.w_gt, "w_var": d.w_var, **oversampling},
+        params={"w_gt": d.w_gt, "w_var": d.w_var, "student_tau": loss.student_tau, **oversampling},
         inputs=[distilled],
         # the main students become versions of one registered model; the ablations do not
         register="" if plan.sweep else f"{cfg.mlflow.experiment}-student",

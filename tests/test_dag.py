@@ -184,6 +184,8 @@ def test_mlflow_run_tree(tiny_study, mlflow_server):
             assert p["oversample"] == "0.05" and p["oversampled"].startswith("left_turn "), name
         if r.data.tags["stage"] == "student":
             assert {"K", "tau", "M_T", "N_S", "form"} <= set(p), name
+            # by default tempered in its distillation loss as its targets were
+            assert float(p["student_tau"]) == float(p["tau"]), name
             assert len(r.data.tags["teacher_runs"].split(",")) == int(p["K"]), name
     assert by_name["ensemble-K=1"].data.params["replicas"] == "2"
     assert by_name["ensemble-K=2"].data.params["rel-FLOPs"] == "2.0"

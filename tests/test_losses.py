@@ -177,8 +177,26 @@ def test_total_loss_adds_the_weighted_gt_loss() -> None:
     assert torch.allclose(out["loss"], out["distill"] + 0.4 * out["gt"])
 
 
+def test_a_tempered_student_is_at_its_optimum_with_the_untempered_teachers_weights() -> None:
+    """student_tau = tau: targets tempered by tau train a student whose own weights are the
+    teacher's before tempering; without it (student_tau = 1) that student is off its optimum."""
+    teacher = _double(random_mixture(2, 6, T, seed=17))
+    targets = teacher.with_temperature(4.0)
+    gt, valid = torch.zeros(2, T, 2, dtype=torch.float64), torch.ones(2, T, dtype=torch.bool)
+    for student_tau, optimum in ((4.0, True), (1.0, False)):
+        student = _requires_grad(teacher)
+        config = DistillConfig(form="one_to_one", w_var=1.0, w_gt=0.0, student_tau=student_tau)
+        total_loss(student, targets, gt, valid, config)["loss"].backward()
+        assert (student.logits.grad.abs().max() < 1e-9) == optimum
+    # tempered at 1, the loss is the one of the student as it is
+    config = DistillConfig(form="mean", w_var=0.5, student_tau=1.0)
+    out = total_loss(teacher, targets, gt, valid, config)
+    assert torch.equal(out["distill"], mean_nll(teacher, targets, 0.5))
+
+
 @pytest.mark.parametrize(
-    ("field", "value"), [("form", "kl"), ("w_var", -0.1), ("num_samples", 0), ("w_gt", -1.0)]
+    ("field", "value"),
+    [("form", "kl"), ("w_var", -0.1), ("num_samples", 0), ("w_gt", -1.0), ("student_tau", 0.0)],
 )
 def test_bad_config_is_rejected_naming_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
