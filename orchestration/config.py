@@ -401,14 +401,16 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
     },
-    # The scaling study of the README on the synthetic world: K=8 CPU teachers of ~600 steps
-    # (the default run's budget per model), students from 1, 4 and 8 of them, two seeds of every
-    # main student and of the baseline, each ensemble size over 4 teacher subsets, and the
-    # appendix's ablations (aggregation: threshold, iterations, refinement, variance).
+    # The scaling study of the README on the synthetic world: K=8 CPU teachers of ~2,350 steps
+    # on 3,000 scenes (a learning curve put 6,400 train examples at 0.68x the fan after 2,400
+    # steps, 14,400 at 0.61x: README), students and baselines of ~670 steps, students from 1, 4
+    # and 8 teachers, two seeds of every main student and of the baseline, each ensemble size
+    # over 4 teacher subsets, and the appendix's ablations (aggregation: threshold, iterations,
+    # refinement, variance).
     "study": {
         "K": 8,
-        "data": {"num_scenes": 1000, "val_fraction": 0.2},
-        "train": {"epochs": 6, "student_epochs": 0},
+        "data": {"num_scenes": 3000},
+        "train": {"epochs": 7, "student_epochs": 2},
         "distill": {"from_sizes": [1, 4, 8]},
         "scaling": {
             "sizes": [1, 2, 4, 8],

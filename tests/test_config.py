@@ -86,9 +86,11 @@ def test_students_train_their_own_epochs_and_a_model_keeps_its_key_whichever_fie
     assert [cfg.train.epochs_of(r) for r in roles] == [cfg.train.epochs, 3, 3]
     assert cfg.train.epochs > 3  # the default run gives its teachers the longer schedule
     assert [load(["train.student_epochs=0"]).train.epochs_of(r) for r in roles] == [4, 4, 4]
-    for preset in ("tiny", "study", "study_eth_ucy"):  # one schedule for every model there
+    for preset in ("tiny", "study_eth_ucy"):  # one schedule for every model there
         t = load([f"preset={preset}"]).train
         assert t.epochs_of("student") == t.epochs_of("teacher") == t.epochs
+    study = load(["preset=study"]).train  # the study's teachers train longer, as the default's
+    assert study.epochs_of("teacher") > study.epochs_of("student") == study.epochs_of("baseline")
 
     def key(role: str, *overrides: str) -> str:
         c = load(list(overrides))
