@@ -440,10 +440,17 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "model": {"num_modes": 20},
         "student": {"num_modes": 20},
         "train": {"epochs": 2, "student_epochs": 0},
-        "ensemble": {"num_modes": 20, "threshold": 0.5},
+        # 0.25 m: of 0.25, 0.5 and 1, the best K=4 ensemble minADE6, minFDE6 and best-of-20 on
+        # the five scenes' val at stop 30 (1 m the best brier-minFDE6 and MR: README)
+        "ensemble": {"num_modes": 20, "threshold": 0.25},
         "eval": {"best_of": 20},
         "distill": {"from_sizes": [1, 4]},
-        "scaling": {"sizes": [1, 2, 4], "subsets": 2, "seeds": 2, "thresholds": [0.25, 0.5, 1]},
+        "scaling": {
+            "sizes": [1, 2, 4],
+            "subsets": 2,
+            "seeds": 2,
+            "thresholds": [0.125, 0.25, 0.5, 1],
+        },
     },
 }
 
