@@ -401,12 +401,12 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
     },
-    # The scaling study of the README on the synthetic world: K=8 CPU teachers of ~2,350 steps
-    # on 3,000 scenes (a learning curve put 6,400 train examples at 0.68x the fan after 2,400
-    # steps, 14,400 at 0.61x: README), students and baselines of ~670 steps, students from 1, 4
-    # and 8 teachers, two seeds of every main student and of the baseline, each ensemble size
-    # over 4 teacher subsets, and the appendix's ablations (aggregation: threshold, iterations,
-    # refinement, variance).
+    # The scaling study of the README on the synthetic world: K=8 CPU teachers of 2,380 steps
+    # on 3,000 scenes (a learning curve at lr 4e-3 put 6,400 train examples at 0.68x the fan
+    # after 2,400 steps, 14,400 at 0.61x: README), students and baselines of 680 steps,
+    # students from 1, 4 and 8 teachers, two seeds of every main student and of the baseline,
+    # each ensemble size over 4 teacher subsets, and the appendix's ablations (aggregation:
+    # threshold, iterations, refinement, variance).
     "study": {
         "K": 8,
         "data": {"num_scenes": 3000},
@@ -441,7 +441,8 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "student": {"num_modes": 20},
         "train": {"epochs": 2, "student_epochs": 0},
         # 0.25 m: of 0.25, 0.5 and 1, the best K=4 ensemble minADE6, minFDE6 and best-of-20 on
-        # the five scenes' val at stop 30 (1 m the best brier-minFDE6 and MR: README)
+        # the five scenes' val at stop 30 (1 m the best brier-minFDE6 and MR; 0.125 m, added at
+        # stop 31, worse than 0.25 m on all of them: README)
         "ensemble": {"num_modes": 20, "threshold": 0.25},
         "eval": {"best_of": 20},
         "distill": {"from_sizes": [1, 4]},
