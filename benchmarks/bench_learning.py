@@ -110,7 +110,7 @@ def main() -> None:
     curves = {}
     recipes = {
         "old": (_Absolute, unit, OLD_LR, 0),
-        "new": (Wayformer, stats, cfg.train.lr, cfg.train.warmup_steps),
+        "new": (Wayformer, stats, cfg.train.lr_of("teacher"), cfg.train.warmup_steps),
     }
     for name in args.recipes:
         cls, sc, lr, warmup = recipes[name]

@@ -129,6 +129,8 @@ class TrainConfig:
     batch_size: int = 64
     lr: float = 4e-3  # chosen on val by a learning-curve sweep (README); the paper's 2e-4 is
     # for 1M steps at batch 256
+    teacher_lr: float = 0.0  # the teachers' rate (0: `lr`): a longer schedule wants a lower
+    # rate (README: at 4,800 steps 2e-3 beat 4e-3 by 0.27 m), the short students keep `lr`
     warmup_steps: int = 100  # linear warm-up, then linear decay to 0
     weight_decay: float = 0.01
     grad_clip: float = 0.25  # 1.0 let one seed in four plateau at 0.82x the fan (README)
@@ -149,6 +151,10 @@ class TrainConfig:
     def epochs_of(self, role: str) -> int:
         """Epochs of a `teacher`, or of a `student` or `baseline` (`student_epochs`, if set)."""
         return self.epochs if role == "teacher" else self.student_epochs or self.epochs
+
+    def lr_of(self, role: str) -> float:
+        """Learning rate of a `teacher` (`teacher_lr`, if set), or of a `student` or `baseline`."""
+        return self.teacher_lr or self.lr if role == "teacher" else self.lr
 
 
 @dataclass(frozen=True)
@@ -401,16 +407,17 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
     },
-    # The scaling study of the README on the synthetic world: K=8 CPU teachers of 2,380 steps
-    # on 3,000 scenes (a learning curve at lr 4e-3 put 6,400 train examples at 0.68x the fan
-    # after 2,400 steps, 14,400 at 0.61x: README), students and baselines of 680 steps,
+    # The scaling study of the README on the synthetic world: K=8 CPU teachers of 4,760 steps
+    # at lr 2e-3 on 3,000 scenes (learning curves: 6,400 train examples at 0.68x the fan after
+    # 2,400 steps at 4e-3, 14,400 at 0.61x; these 21,552 at 0.55x after 4,800 steps at 2e-3,
+    # 0.63x at 4e-3: README), students and baselines of 680 steps at 4e-3,
     # students from 1, 4 and 8 teachers, two seeds of every main student and of the baseline,
     # each ensemble size over 4 teacher subsets, and the appendix's ablations (aggregation:
     # threshold, iterations, refinement, variance).
     "study": {
         "K": 8,
         "data": {"num_scenes": 3000},
-        "train": {"epochs": 7, "student_epochs": 2},
+        "train": {"epochs": 14, "student_epochs": 2, "teacher_lr": 2e-3},
         "distill": {"from_sizes": [1, 4, 8]},
         "scaling": {
             "sizes": [1, 2, 4, 8],
@@ -559,6 +566,7 @@ def _check_pipeline(cfg: Config) -> None:
         _check(getattr(t, key) >= 1, f"train.{key}", f"must be >= 1, got {getattr(t, key)}")
     _check(t.student_epochs >= 0, "train.student_epochs", f"must be >= 0, got {t.student_epochs}")
     _check(t.lr > 0, "train.lr", f"must be > 0, got {t.lr}")
+    _check(t.teacher_lr >= 0, "train.teacher_lr", f"must be >= 0, got {t.teacher_lr}")
     _check(0 <= t.mirror <= 1, "train.mirror", f"must be in [0, 1], got {t.mirror}")
     _check(t.warmup_steps >= 0, "train.warmup_steps", f"must be >= 0, got {t.warmup_steps}")
     _check(t.weight_decay >= 0, "train.weight_decay", f"must be >= 0, got {t.weight_decay}")

@@ -40,6 +40,8 @@ def train_key(
     # the epochs this role trains: a model keeps its key whichever field set them
     train["epochs"] = cfg.train.epochs_of(role)
     del train["student_epochs"]
+    train["lr"] = cfg.train.lr_of(role)  # likewise the rate
+    del train["teacher_lr"]
     # bootstrap changes only multi-head models, and only when off: other keys stay as they were
     if model.ensemble_heads == 1 or train["bootstrap"]:
         del train["bootstrap"]
@@ -89,7 +91,7 @@ def gt_job(
         seed=seed,
         epochs=t.epochs_of(role),
         batch_size=t.batch_size,
-        lr=t.lr,
+        lr=t.lr_of(role),
         warmup_steps=t.warmup_steps,
         weight_decay=t.weight_decay,
         grad_clip=t.grad_clip,

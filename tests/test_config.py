@@ -91,6 +91,11 @@ def test_students_train_their_own_epochs_and_a_model_keeps_its_key_whichever_fie
         assert t.epochs_of("student") == t.epochs_of("teacher") == t.epochs
     study = load(["preset=study"]).train  # the study's teachers train longer, as the default's
     assert study.epochs_of("teacher") > study.epochs_of("student") == study.epochs_of("baseline")
+    # ... and at a lower rate, the students at the default's
+    assert (
+        study.lr_of("teacher") < study.lr_of("student") == study.lr_of("baseline") == cfg.train.lr
+    )
+    assert [cfg.train.lr_of(r) for r in roles] == [cfg.train.lr] * 3  # the default: one rate
 
     def key(role: str, *overrides: str) -> str:
         c = load(list(overrides))
@@ -100,6 +105,10 @@ def test_students_train_their_own_epochs_and_a_model_keeps_its_key_whichever_fie
     assert key("baseline") == key("baseline", "train.epochs=3", "train.student_epochs=0")
     assert key("baseline") != key("baseline", "train.student_epochs=4")
     assert key("teacher") == key("teacher", "train.student_epochs=5")  # not a teacher's
+    # the rate likewise: a teacher at 4e-3 is the same model whichever field set it
+    assert key("teacher") == key("teacher", "train.lr=1e-3", "train.teacher_lr=4e-3")
+    assert key("teacher") != key("teacher", "train.teacher_lr=2e-3")
+    assert key("baseline") == key("baseline", "train.teacher_lr=2e-3")  # not a baseline's
 
 
 @pytest.mark.parametrize("name", list(PRESETS))
@@ -153,6 +162,7 @@ def test_every_model_preset_is_valid(name):
         ("ensemble.variance=both", "ensemble.variance"),
         ("train.warmup_steps=-1", "train.warmup_steps"),
         ("train.student_epochs=-1", "train.student_epochs"),
+        ("train.teacher_lr=-1", "train.teacher_lr"),
         ("eval.best_of=-1", "eval.best_of"),
         ("eval.split=a/b", "eval.split"),
     ],
