@@ -9,6 +9,11 @@ two stages:
    the most not-yet-covered probability mass and mark that neighbourhood covered. Once
    everything is covered and fewer than M modes are picked, pick by mass times squared distance
    to the nearest pick (a deterministic k-means++ step), so exactly M modes come out.
+   `select="facility"` picks by another rule (not the paper's): greedy facility location,
+   each pick the mode that most lowers the input mass's expected distance (the same scaled
+   distance) to its nearest pick, the first the mass's weighted medoid. It aims the picks at
+   best-of-M displacement (minADE, minFDE) rather than at covering dense neighbourhoods, and
+   the threshold only scales the distance, so it does not change the picks.
 2. Refinement, `iterations` times, by `refine`; the picks are the start.
    - "kmeans" (default; the paper's "iterative refinement stage similar to KMeans clustering
      starting from the initial set of modes"): assign every input mode to its nearest centre by
@@ -45,7 +50,8 @@ Two implementations compute the cover and the k-means, held equal by the tests:
   the greedy is one mat-vec on it plus row updates that read each row at most once in all;
   k-means is `[N, M]` distances per iteration; the moments are `[M, N] x [N, 2T]` float64
   matmuls.
-Soft EM is torch on every device: an iteration is two `[N, ~3T] x [~3T, M]` matmuls.
+Soft EM is torch on every device: an iteration is two `[N, ~3T] x [~3T, M]` matmuls. So are
+the facility-location picks: the `[N, N]` distances once, then one `[N, N]` pass per pick.
 Memory: the torch cover, the torch moments and EM run on chunks of `max_pairs // N^2` examples
 (the float64 `[chunk, N, N]` neighbour matrix plus the rows it gathers: 64 MiB by default); the
 numba backend needs no chunks: per example, neighbour lists (a few % of N^2 indices, 8 bytes
@@ -71,6 +77,7 @@ from models.mixture import TrajectoryMixture
 
 # Default horizons as fractions of the future: 3, 5 and 8 s of WOMD's 8 s.
 HORIZON_FRACTIONS = (3 / 8, 5 / 8, 1.0)
+SELECT = ("cover", "facility")
 REFINE = ("kmeans", "em", "none")
 VARIANCE = ("members", "total")
 BACKENDS = ("auto", "numba", "torch")
@@ -91,6 +98,7 @@ def aggregate(
     refine: str = "kmeans",
     variance: str = "members",
     backend: str = "auto",
+    select: str = "cover",
 ) -> TrajectoryMixture:
     """Aggregates a mixture of N modes into one of `num_modes` modes.
 
@@ -110,6 +118,9 @@ def aggregate(
         variance: With "kmeans": "members" (the members' weighted mean variance) or "total"
             (plus the spread of their means around the centre).
         backend: "numba" (CPU tensors only), "torch", or "auto" (numba on CPU, else torch).
+            With `select="facility"` the picks and assignments are torch on every backend.
+        select: The picks: "cover" (the paper's greedy cover) or "facility" (greedy
+            facility location; see the module docstring).
 
     Returns:
         A mixture `[..., M]`, most probable mode first, probabilities summing to 1.
@@ -130,6 +141,7 @@ def aggregate(
         ("refine", refine, REFINE),
         ("variance", variance, VARIANCE),
         ("backend", backend, BACKENDS),
+        ("select", select, SELECT),
     ]:
         if value not in allowed:
             raise ValueError(f"{key}: must be one of {', '.join(allowed)}, got {value!r}")
@@ -148,12 +160,13 @@ def aggregate(
     kmeans = refine == "kmeans" and iterations > 0
     num_assign = iterations if kmeans else 1
     pair_chunk = max(1, max_pairs // (n * n))
-    if use_numba:
+    if use_numba and select == "cover":
         picks, hist = _cover_and_assign_numba(w, x, cols, scale, num_modes, num_assign)
     else:
+        pick = _greedy_cover if select == "cover" else _facility
         picks, hist = _by_chunks(
-            lambda c: _cover_and_assign(
-                w[c], x[c].index_select(2, cols).double() * scale, num_modes, num_assign
+            lambda c: _pick_and_assign(
+                pick, w[c], x[c].index_select(2, cols).double() * scale, num_modes, num_assign
             ),
             len(w),
             pair_chunk,
@@ -319,13 +332,39 @@ def _kmeans_result(
     )
 
 
-def _cover_and_assign(
-    w: torch.Tensor, points: torch.Tensor, num_modes: int, num_assign: int
+def _pick_and_assign(
+    pick, w: torch.Tensor, points: torch.Tensor, num_modes: int, num_assign: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Torch backend of the cover and the k-means assignments, on weights `w [b, N]` and the
-    float64 scaled points `[b, N, F]`: picks `[b, M]` and assignments `hist [b, A, N]`."""
-    picks = _greedy_cover(w, points, num_modes)
+    """Torch backend of the picks (`pick`: `_greedy_cover` or `_facility`) and the k-means
+    assignments, on weights `w [b, N]` and the float64 scaled points `[b, N, F]`: picks
+    `[b, M]` and assignments `hist [b, A, N]`."""
+    picks = pick(w, points, num_modes)
     return picks, _assign(w.double(), points, picks, num_assign)
+
+
+def _facility(w: torch.Tensor, points: torch.Tensor, num_modes: int) -> torch.Tensor:
+    """Greedy facility location: M mode indices `[b, M]` from weights `w [b, N]` and scaled
+    points `[b, N, F]`, each pick the mode that most lowers sum_j w_j min_picks |x_j - x_pick|.
+
+    Memory: the `[b, N, N]` float64 distances and one temporary of their size. Ties go to the
+    lowest index (argmin's first minimum); a pick that lowers nothing (every mass already at
+    distance 0) is the lowest unpicked index.
+    """
+    b, n, _ = points.shape
+    rows = torch.arange(b, device=w.device)
+    dist = torch.cdist(points, points)  # [b, N, N]: dist[j, i] = |x_j - x_i|
+    w = w.double()[..., None]  # [b, N, 1]
+    nearest = torch.full((b, n), math.inf, dtype=dist.dtype, device=dist.device)
+    chosen = torch.zeros(b, n, dtype=torch.bool, device=w.device)
+    picks = []
+    for _ in range(num_modes):
+        # the expected distance to the nearest pick if i were added, for every i
+        cost = (w * torch.minimum(nearest[..., None], dist)).sum(1)  # [b, N]
+        pick = cost.masked_fill_(chosen, math.inf).argmin(-1)
+        picks.append(pick)
+        chosen[rows, pick] = True
+        nearest = torch.minimum(nearest, dist[rows, :, pick])
+    return torch.stack(picks, -1)
 
 
 def _greedy_cover(w: torch.Tensor, points: torch.Tensor, num_modes: int) -> torch.Tensor:
@@ -455,7 +494,7 @@ def _cover_and_assign_numba(
     num_modes: int,
     num_assign: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The numba backend of `_cover_and_assign`, on the whole batch, from the means `x
+    """The numba backend of `_pick_and_assign` with the cover, on the whole batch, from the means `x
     [B, N, 2T]` (it takes the points `x[..., cols] * scale` itself)."""
     from models import aggregate_numba  # here: numba loads (and compiles) on first use only
 

@@ -27,6 +27,7 @@ from scenes.schema import SceneSizes
 DATASETS = ("synthetic", "av2", "womd", "eth_ucy")
 ENSEMBLE_METHODS = ("aggregate", "endpoint_nms", "top")
 REFINES = ("kmeans", "em", "none")  # models.aggregate.REFINE
+SELECTS = ("cover", "facility")  # models.aggregate.SELECT
 VARIANCES = ("members", "total")  # models.aggregate.VARIANCE
 DISTILL_FORMS = ("mean", "sampled", "one_to_one")
 ETH_UCY_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
@@ -168,6 +169,7 @@ class Reduction:
     iterations: int = 2  # refinement iterations
     refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
     variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
+    select: str = "cover"  # the picks: cover (the paper's), facility (greedy facility location)
 
 
 @dataclass
@@ -184,6 +186,8 @@ class EnsembleConfig:
     iterations: int = 2  # refinement iterations (chosen on the synthetic study's val: README)
     refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
     variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
+    select: str = "cover"  # the picks: cover (the paper's), facility (the mass's expected
+    # distance to its nearest pick, greedily lowered: models/aggregate.py)
     actors: int = 2  # Ray Data actor pool size
     cpus_per_actor: float = 0.5  # fractional on small machines
     gpus_per_actor: float = 0.0
@@ -191,7 +195,9 @@ class EnsembleConfig:
 
     def reduction(self) -> Reduction:
         """The aggregation settings of this section."""
-        return Reduction(self.method, self.threshold, self.iterations, self.refine, self.variance)
+        return Reduction(
+            self.method, self.threshold, self.iterations, self.refine, self.variance, self.select
+        )
 
 
 @dataclass
@@ -242,6 +248,7 @@ class ScalingConfig:
     iterations: list[int] = field(default_factory=list)  # ensemble-K refined this many times
     refines: list[str] = field(default_factory=list)  # ensemble-K refined each way
     variances: list[str] = field(default_factory=list)  # ensemble-K with each k-means variance
+    selects: list[str] = field(default_factory=list)  # ensemble-K picked each way
     scenes: list[str] = field(default_factory=lambda: list(ETH_UCY_SCENES))  # held out in turn
     # by `python -m orchestration.loo`
 
@@ -413,7 +420,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
     # 0.63x at 4e-3: README), students and baselines of 680 steps at 4e-3,
     # students from 1, 4 and 8 teachers, two seeds of every main student and of the baseline,
     # each ensemble size over 4 teacher subsets, and the appendix's ablations (aggregation:
-    # threshold, iterations, refinement, variance).
+    # threshold, iterations, refinement, variance, picks).
     "study": {
         "K": 8,
         "data": {"num_scenes": 3000},
@@ -430,6 +437,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
             "iterations": [0, 2, 8],
             "refines": ["em", "none"],
             "variances": ["total"],
+            "selects": ["facility"],
         },
     },
     # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics), sized to run the five held-out
@@ -598,7 +606,11 @@ def _check_pipeline(cfg: Config) -> None:
     )
     _check(e.threshold > 0, "ensemble.threshold", f"must be > 0, got {e.threshold}")
     _check(e.iterations >= 0, "ensemble.iterations", f"must be >= 0, got {e.iterations}")
-    for key, value, allowed in (("refine", e.refine, REFINES), ("variance", e.variance, VARIANCES)):
+    for key, value, allowed in (
+        ("refine", e.refine, REFINES),
+        ("variance", e.variance, VARIANCES),
+        ("select", e.select, SELECTS),
+    ):
         _check(
             value in allowed,
             f"ensemble.{key}",
@@ -676,6 +688,7 @@ def _check_study(cfg: Config) -> None:
     for key, values, allowed in (
         ("refines", sc.refines, REFINES),
         ("variances", sc.variances, VARIANCES),
+        ("selects", sc.selects, SELECTS),
     ):
         _check(
             set(values) <= set(allowed),

@@ -62,6 +62,7 @@ def reduce_modes(mixture: TrajectoryMixture, num_modes: int, how: Reduction) -> 
             iterations=how.iterations,
             refine=how.refine,
             variance=how.variance,
+            select=how.select,
         )
     if how.method == "endpoint_nms":
         return endpoint_nms(mixture, num_modes, threshold=how.threshold)
@@ -126,6 +127,8 @@ class EnsembleActor:
 def ensemble_key(e: EnsembleConfig, teachers: list[Trained]) -> str:
     """Distillation targets depend on the teachers and the ensemble settings, nothing else."""
     settings = {k: v for k, v in asdict(e).items() if k not in _NOT_RESULT}
+    if settings["select"] == "cover":  # the picks before `select` existed: those keys stay
+        del settings["select"]
     what = {"teachers": [t.key for t in teachers], "ensemble": settings, "columns": _COLUMNS}
     return fingerprint(what)
 

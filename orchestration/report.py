@@ -70,14 +70,15 @@ SECTIONS = (
         lambda g: g.startswith("student-MT="),
     ),
     (
-        "Aggregation of the K ensemble: threshold, iterations, refinement, variance, top-M and "
-        "all K*N modes",
+        "Aggregation of the K ensemble: threshold, iterations, refinement, variance, picks, "
+        "top-M and all K*N modes",
         lambda g: g.startswith(
             (
                 "ensemble-thr=",
                 "ensemble-iters=",
                 "ensemble-refine=",
                 "ensemble-var=",
+                "ensemble-select=",
                 "ensemble-top",
                 "ensemble-all",
             )

@@ -13,7 +13,7 @@ spread over its replicas is the noise every gain is read against. Groups:
     student-K=k          distilled from the first k teachers (k = 1: self-distillation)
     student-tau=t, student-wvar=w, student-MT=m-NS=n[-1:1]   ablation students (from all K)
     ensemble-tau=t, ensemble-thr=d, ensemble-iters=i, ensemble-refine=r, ensemble-var=v,
-    ensemble-top, ensemble-all
+    ensemble-select=s, ensemble-top, ensemble-all
                          the K ensemble read another way (eval only)
     constant-velocity, cv-fan, cv-fan-N, anchors
                          the physics baselines (orchestration/physics.py), fitted on train
@@ -172,6 +172,7 @@ def readings(cfg: Config) -> list[Reading]:
     aggregation += [(f"iters={i}", {"iterations": i}) for i in sc.iterations]
     aggregation += [(f"refine={r}", {"refine": r}) for r in sc.refines]
     aggregation += [(f"var={v}", {"variance": v}) for v in sc.variances]
+    aggregation += [(f"select={v}", {"select": v}) for v in sc.selects]
     if aggregation:
         aggregation += [("top", {"method": "top"}), ("all", {"method": "all"})]
     out += [

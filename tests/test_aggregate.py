@@ -13,7 +13,7 @@ import torch
 from helpers_models import random_mixture
 
 from benchmarks.aggregate_reference import reference_kmeans
-from models.aggregate import REFINE, aggregate, endpoint_nms
+from models.aggregate import REFINE, SELECT, aggregate, endpoint_nms
 from models.mixture import TrajectoryMixture
 
 T = 20
@@ -89,13 +89,14 @@ def test_exact_ties_go_to_the_lowest_mode_index(backend: str) -> None:
     [("kmeans", "members", 1), ("kmeans", "members", 8), ("kmeans", "total", 8), ("em", "", 8)],
 )
 @pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("select", SELECT)
 def test_separated_clusters_come_back_as_their_means_and_masses(
-    refine: str, variance: str, iterations: int, backend: str
+    refine: str, variance: str, iterations: int, backend: str, select: str
 ) -> None:
     flat, probs, mean, log_std = _clusters([0.5, 0.3, 0.2])
     got = aggregate(
         flat, 3, threshold=3.0, iterations=iterations, refine=refine,
-        variance=variance or "members", backend=backend,
+        variance=variance or "members", backend=backend, select=select,
     )  # fmt: skip
     w = (probs / probs.sum(-1, keepdim=True))[..., None, None]  # within-cluster weights
     want_mean = (w * mean).sum(1)  # [3, T, 2]
@@ -110,8 +111,9 @@ def test_separated_clusters_come_back_as_their_means_and_masses(
 @pytest.mark.parametrize("extra", [0, 2])
 @pytest.mark.parametrize("iterations", [1, 8, 32])
 @pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("select", SELECT)
 def test_kmeans_never_merges_clusters_further_apart_than_the_threshold(
-    extra: int, iterations: int, backend: str
+    extra: int, iterations: int, backend: str, select: str
 ) -> None:
     # Three tight clusters 1.25 thresholds apart in a row, the middle one light: every cluster
     # keeps its own modes and exactly its own mass, whatever the modes to spare (extra).
@@ -123,7 +125,9 @@ def test_kmeans_never_merges_clusters_further_apart_than_the_threshold(
     within = torch.rand(3, per, generator=g) + 0.5
     probs = (within / within.sum(-1, keepdim=True) * cluster_mass[:, None]).reshape(-1)
     mix = _offsets(offsets, probs)
-    got = aggregate(mix, 3 + extra, threshold=thr, iterations=iterations, backend=backend)
+    got = aggregate(
+        mix, 3 + extra, threshold=thr, iterations=iterations, backend=backend, select=select
+    )
     shift = got.mean[0] - (mix.mean[0, 0] - offsets[0])  # [M, T, 2]: output modes are shifted
     # copies of the path too
     assert torch.allclose(shift, shift[:, :1].expand_as(shift), atol=1e-4)
@@ -177,6 +181,39 @@ def test_greedy_picks_the_heaviest_neighbourhood_not_the_most_probable_mode() ->
     got = aggregate(mix, 1, threshold=3.0, iterations=0)
     assert got.mean[0, 0, -1].tolist() == pytest.approx([30.0, 0.0], abs=1.5)
     assert mix.top(1).mean[0, 0, -1].tolist() == pytest.approx([20.0, 20.0], abs=1.5)
+
+
+def test_facility_picks_what_lowers_the_expected_distance_most_not_the_densest_spot() -> None:
+    # On a line (one horizon at 1 m: distance = |offset difference|), five modes of mass 0.2
+    # at 0, 0.05, -4, 4 and 8. Expected distance to the nearest of the picks, facility's rule:
+    # alone, 0.05 is best (0.2 * 16.0 = 3.2 against 3.21 for 0 and 3.99 for 4); added to
+    # 0.05, 8 lowers it to 1.61, 4 to 1.62 and -4 to 2.39. The cover picks the densest
+    # neighbourhood first (0 and 0.05 cover each other: 0.4, the tie to index 0), then the
+    # heaviest uncovered one: the three singletons tie and -4 has the lowest index.
+    x = torch.tensor([0.0, 0.05, -4.0, 4.0, 8.0])
+    mix = _offsets(torch.stack([torch.zeros(5), x], -1), torch.full((5,), 0.2))
+    kw = {"threshold": 1.0, "horizons": [T - 1], "iterations": 0}
+
+    def picked(select: str, m: int) -> list[float]:
+        got = aggregate(mix, m, **kw, select=select)
+        return sorted(round(float(v), 2) for v in got.mean[0, :, -1, 1])
+
+    assert picked("facility", 1) == [0.05]
+    assert picked("facility", 2) == [0.05, 8.0]
+    assert picked("cover", 2) == [-4.0, 0.0]
+
+
+@pytest.mark.parametrize("select", SELECT)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_facility_and_cover_keep_the_total_mass_and_pick_m_distinct_modes(
+    select: str, backend: str
+) -> None:
+    mix = random_mixture(3, 120, T, seed=4)
+    for iterations in (0, 2):
+        got = aggregate(mix, 6, iterations=iterations, select=select, backend=backend)
+        assert torch.allclose(got.probs().sum(-1), torch.ones(3), atol=1e-6)
+        pairwise = (got.mean[:, :, None] - got.mean[:, None]).norm(dim=-1).sum(-1)
+        assert bool((pairwise + torch.eye(6) > 0).all())
 
 
 @pytest.mark.parametrize(

@@ -2,13 +2,15 @@
 
 import subprocess
 import sys
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import pytest
 
 from models.presets import PRESETS
-from orchestration.config import DATA_PRESETS, ConfigError, data_fingerprint, load
+from orchestration.config import DATA_PRESETS, ConfigError, data_fingerprint, fingerprint, load
+from orchestration.ensemble import _COLUMNS, _NOT_RESULT, ensemble_key
 from orchestration.teachers import train_key
+from orchestration.trainers import Trained
 
 
 def test_defaults_and_presets_compose():
@@ -159,6 +161,8 @@ def test_every_model_preset_is_valid(name):
         ("scaling.iterations=[-1]", "scaling.iterations"),
         ("scaling.refines=[hard]", "scaling.refines"),
         ("ensemble.refine=soft", "ensemble.refine"),
+        ("ensemble.select=nms", "ensemble.select"),
+        ("scaling.selects=[cover,best]", "scaling.selects"),
         ("ensemble.variance=both", "ensemble.variance"),
         ("train.warmup_steps=-1", "train.warmup_steps"),
         ("train.student_epochs=-1", "train.student_epochs"),
@@ -204,3 +208,13 @@ def test_a_job_refuses_a_bad_key_before_it_imports_torch_ray_or_mlflow(job):
     assert proc.stdout.split() == ["2", "[]"], proc.stdout + proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "no_such_key" in lines[0], proc.stderr
+
+
+def test_target_keys_change_with_the_picks_and_keep_their_old_value_for_the_cover():
+    teachers = [Trained("teacher#0", "k0", "/nowhere", {}, "run0")]
+    cover, facility = (load([f"ensemble.select={s}"]).ensemble for s in ("cover", "facility"))
+    assert ensemble_key(cover, teachers) != ensemble_key(facility, teachers)
+    # the cover's key is the one of before `select` existed: the settings without it
+    before = {k: v for k, v in asdict(cover).items() if k not in _NOT_RESULT and k != "select"}
+    want = fingerprint({"teachers": ["k0"], "ensemble": before, "columns": _COLUMNS})
+    assert ensemble_key(cover, teachers) == want

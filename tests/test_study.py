@@ -48,6 +48,7 @@ def test_study_plan_covers_every_sweep():
             "scaling.iterations=[0]",
             "scaling.refines=[em,none]",
             "scaling.variances=[total]",
+            "scaling.selects=[facility]",
         ]
     )
     plans = {p.name: p for p in students(cfg)}
@@ -77,6 +78,8 @@ def test_study_plan_covers_every_sweep():
         and how["ensemble-refine=none#0"].refine == "none"
     )
     assert how["ensemble-var=total#0"].variance == "total"
+    assert how["ensemble-select=facility#0"].select == "facility"
+    assert how["ensemble-select=facility#0"].refine == cfg.ensemble.refine  # only the picks
     assert how["ensemble-K=8#0"] == cfg.ensemble.reduction()  # k-means by default
     assert all(len(r.members) == 8 for n, r in reads.items() if not n.startswith("ensemble-K="))
 
