@@ -165,11 +165,11 @@ class Reduction:
     reading use one."""
 
     method: str = "aggregate"  # aggregate (MultiPath++), endpoint_nms, top; all (eval: none)
-    threshold: float = 2.0  # aggregation neighbour distance [m]
+    threshold: float = 2.0  # aggregation neighbour distance [m] (the cover's)
     iterations: int = 2  # refinement iterations
     refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
     variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
-    select: str = "cover"  # the picks: cover (the paper's), facility (greedy facility location)
+    select: str = "facility"  # the picks: facility (greedy facility location), cover (the paper's)
 
 
 @dataclass
@@ -182,12 +182,15 @@ class EnsembleConfig:
     weights: list[float] = field(default_factory=list)  # w_k; empty: uniform
     num_modes: int = 6  # M_T
     method: str = "aggregate"  # aggregate (MultiPath++), endpoint_nms, top
-    threshold: float = 2.0  # aggregation neighbour distance [m]
+    threshold: float = 2.0  # aggregation neighbour distance [m] (the cover's; facility picks
+    # and k-means read only the ratios of per-horizon values)
     iterations: int = 2  # refinement iterations (chosen on the synthetic study's val: README)
     refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
     variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
-    select: str = "cover"  # the picks: cover (the paper's), facility (the mass's expected
-    # distance to its nearest pick, greedily lowered: models/aggregate.py)
+    select: str = "facility"  # the picks: facility (the mass's expected distance to its
+    # nearest pick, greedily lowered: models/aggregate.py), or the paper's greedy cover. Chosen
+    # on the synthetic study's val (K=8: lower minADE, minFDE, brier-minFDE and NLL, higher
+    # soft-mAP, equal MR) and the default run's (README); with it the threshold moves nothing
     actors: int = 2  # Ray Data actor pool size
     cpus_per_actor: float = 0.5  # fractional on small machines
     gpus_per_actor: float = 0.0
@@ -420,7 +423,8 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
     # 0.63x at 4e-3: README), students and baselines of 680 steps at 4e-3,
     # students from 1, 4 and 8 teachers, two seeds of every main student and of the baseline,
     # each ensemble size over 4 teacher subsets, and the appendix's ablations (aggregation:
-    # threshold, iterations, refinement, variance, picks).
+    # iterations, refinement, variance, the cover's picks; no threshold sweep: the default
+    # facility picks do not read it).
     "study": {
         "K": 8,
         "data": {"num_scenes": 3000},
@@ -433,11 +437,10 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
             "taus": [1, 2, 4, 8, 16],
             "w_vars": [0, 0.5],
             "mappings": ["6/6/1:1", "16/6", "16/16/1:1", "16/16"],
-            "thresholds": [1, 2, 4],
             "iterations": [0, 2, 8],
             "refines": ["em", "none"],
             "variances": ["total"],
-            "selects": ["facility"],
+            "selects": ["cover"],
         },
     },
     # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics), sized to run the five held-out
@@ -458,7 +461,9 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         # 0.25 m: of 0.25, 0.5 and 1, the best K=4 ensemble minADE6, minFDE6 and best-of-20 on
         # the five scenes' val at stop 30 (1 m the best brier-minFDE6 and MR; 0.125 m, added at
         # stop 31, worse than 0.25 m on all of them: README)
-        "ensemble": {"num_modes": 20, "threshold": 0.25},
+        # the cover: the picks the threshold was chosen for (facility picks, the default since
+        # stop 32, were not measured here)
+        "ensemble": {"num_modes": 20, "threshold": 0.25, "select": "cover"},
         "eval": {"best_of": 20},
         "distill": {"from_sizes": [1, 4]},
         "scaling": {

@@ -203,6 +203,15 @@ def test_facility_picks_what_lowers_the_expected_distance_most_not_the_densest_s
     assert picked("cover", 2) == [-4.0, 0.0]
 
 
+def test_facility_picks_and_their_kmeans_do_not_read_a_uniform_threshold() -> None:
+    # Every distance scales by 1 / threshold: the argmins of facility location and of the
+    # nearest centre stay where they are (the cover's neighbourhoods do not).
+    mix = random_mixture(3, 120, T, seed=5, spread=4.0)
+    one, four = (aggregate(mix, 6, threshold=t, select="facility") for t in (1.0, 4.0))
+    _same(one, four, atol=0)
+    assert not torch.equal(*(aggregate(mix, 6, threshold=t).mean for t in (1.0, 4.0)))
+
+
 @pytest.mark.parametrize("select", SELECT)
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_facility_and_cover_keep_the_total_mass_and_pick_m_distinct_modes(
