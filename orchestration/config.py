@@ -169,7 +169,7 @@ class Reduction:
     iterations: int = 2  # refinement iterations
     refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
     variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
-    select: str = "facility"  # the picks: facility (greedy facility location), cover (the paper's)
+    select: str = "cover"  # the picks: cover (the paper's), facility (greedy facility location)
 
 
 @dataclass
@@ -187,10 +187,9 @@ class EnsembleConfig:
     iterations: int = 2  # refinement iterations (chosen on the synthetic study's val: README)
     refine: str = "kmeans"  # kmeans (the paper's), em (soft EM), none
     variance: str = "members"  # k-means output variance: members' mean, or total (+ spread)
-    select: str = "facility"  # the picks: facility (the mass's expected distance to its
-    # nearest pick, greedily lowered: models/aggregate.py), or the paper's greedy cover. Chosen
-    # on the synthetic study's val (K=8: lower minADE, minFDE, brier-minFDE and NLL, higher
-    # soft-mAP, equal MR) and the default run's (README); with it the threshold moves nothing
+    select: str = "cover"  # the targets' picks: the paper's greedy cover, or facility (the
+    # mass's expected distance to its nearest pick, greedily lowered: models/aggregate.py); a
+    # student of facility targets was worse on the default run (README), `eval.select` differs
     actors: int = 2  # Ray Data actor pool size
     cpus_per_actor: float = 0.5  # fractional on small machines
     gpus_per_actor: float = 0.0
@@ -224,6 +223,10 @@ class EvalConfig:
 
     num_modes: int = 6  # predictions scored per model (aggregated down to this)
     tau: float = 1.0  # temperature of the ensembles being scored (1: as trained)
+    select: str = "facility"  # the picks when a model or ensemble with more modes is read at
+    # num_modes (the rest of the aggregation is `ensemble.*`): facility, chosen on the synthetic
+    # study's val (its K=8 ensemble: lower minADE, minFDE, brier-minFDE and NLL, higher soft-mAP,
+    # equal MR) and the default run's (README); cover, the targets' (the paper's)
     best_of: int = 0  # also minADE/minFDE over this many modes (ETH/UCY: 20); 0: off
     split: str = "val"  # the split scored (tune on val; read test once)
     figures: int = 4  # val examples drawn (single teacher vs ensemble vs student)
@@ -299,6 +302,11 @@ class Config:
     scaling: ScalingConfig = field(default_factory=ScalingConfig)
     mlflow: MlflowConfig = field(default_factory=MlflowConfig)
     ray: RayConfig = field(default_factory=RayConfig)
+
+    def scored_reduction(self) -> Reduction:
+        """How stage 5 reads a mixture of more than `eval.num_modes` modes: the ensemble's
+        aggregation with `eval.select`'s picks."""
+        return replace(self.ensemble.reduction(), select=self.eval.select)
 
     def teacher_seeds(self) -> list[int]:
         """The K teachers' seeds."""
@@ -424,7 +432,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
     # students from 1, 4 and 8 teachers, two seeds of every main student and of the baseline,
     # each ensemble size over 4 teacher subsets, and the appendix's ablations (aggregation:
     # iterations, refinement, variance, the cover's picks; no threshold sweep: the default
-    # facility picks do not read it).
+    # reading's facility picks do not read it).
     "study": {
         "K": 8,
         "data": {"num_scenes": 3000},
@@ -440,7 +448,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
             "iterations": [0, 2, 8],
             "refines": ["em", "none"],
             "variances": ["total"],
-            "selects": ["cover"],
+            "selects": ["cover"],  # the K=8 ensemble read with the targets' picks
         },
     },
     # ETH/UCY with 20 modes (best-of-20 and the 6-mode metrics), sized to run the five held-out
@@ -461,10 +469,10 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         # 0.25 m: of 0.25, 0.5 and 1, the best K=4 ensemble minADE6, minFDE6 and best-of-20 on
         # the five scenes' val at stop 30 (1 m the best brier-minFDE6 and MR; 0.125 m, added at
         # stop 31, worse than 0.25 m on all of them: README)
-        # the cover: the picks the threshold was chosen for (facility picks, the default since
-        # stop 32, were not measured here)
-        "ensemble": {"num_modes": 20, "threshold": 0.25, "select": "cover"},
-        "eval": {"best_of": 20},
+        "ensemble": {"num_modes": 20, "threshold": 0.25},
+        # read with the cover, the picks the threshold was chosen for (facility picks, the
+        # default reading since stop 32, were not measured here)
+        "eval": {"best_of": 20, "select": "cover"},
         "distill": {"from_sizes": [1, 4]},
         "scaling": {
             "sizes": [1, 2, 4],
@@ -644,6 +652,11 @@ def _check_pipeline(cfg: Config) -> None:
     _check(s.w_var >= 0, "distill.w_var", f"must be >= 0, got {s.w_var}")
     _check(s.num_samples >= 1, "distill.num_samples", f"must be >= 1, got {s.num_samples}")
     _check(ev.tau > 0, "eval.tau", f"must be > 0, got {ev.tau}")
+    _check(
+        ev.select in SELECTS,
+        "eval.select",
+        f"must be one of {', '.join(SELECTS)}, got {ev.select!r}",
+    )
     _check(
         cfg.student.ensemble_heads == 1,
         "student.ensemble_heads",

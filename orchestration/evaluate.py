@@ -2,7 +2,8 @@
 
 An actor loads the K teachers and every student and baseline once and, per batch, scores each
 single teacher, each ensemble reading of `study.readings` (a subset of teachers, tempered, mixed,
-reduced to `eval.num_modes` modes like the distillation targets, or read another way), and each
+reduced to `eval.num_modes` modes by `Config.scored_reduction`: the targets' aggregation with
+`eval.select`'s picks, or read another way), and each
 student and baseline. Per-example metrics come back as columns; the WOMD report, whose mAP pools
 over the split, comes back as per-example records that the driver merges and computes once, so
 the result does not depend on how Ray batched the data.
@@ -69,7 +70,7 @@ class EvalSpec:
     models: dict[str, str]  # student and baseline name -> checkpoint
     readings: list[Reading]
     num_modes: int
-    reduction: Reduction  # how single models with more modes are reduced (as the targets were)
+    reduction: Reduction  # how single models with more modes are reduced (scored_reduction)
     best_of: int  # 0: off
     womd: WomdConfig | None  # None where the WOMD report does not apply (other step rates)
 
@@ -218,7 +219,7 @@ def evaluate(
         models={m.name: m.checkpoint for m in models},
         readings=readings,
         num_modes=ev.num_modes,
-        reduction=e.reduction(),
+        reduction=cfg.scored_reduction(),
         best_of=ev.best_of,
         womd=womd_config(cfg.data.dt),
     )

@@ -199,11 +199,10 @@ def compare(
 
 def min_ade_scorer(cfg: Config) -> Callable[[Outputs, Mapping[str, torch.Tensor]], torch.Tensor]:
     """minADE `[B]` as stage 5 scores a model: its modes reduced to `eval.num_modes` first."""
-    e = cfg.ensemble
 
     def score(outputs: Outputs, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         full = TrajectoryMixture(*outputs)
-        scored = reduce_modes(full, cfg.eval.num_modes, e.reduction())
+        scored = reduce_modes(full, cfg.eval.num_modes, cfg.scored_reduction())
         return min_ade(scored.mean, batch["fut_xy"], batch["fut_valid"])
 
     return score

@@ -48,7 +48,7 @@ def draw(cfg: Config, split: dict[str, Any], teachers: list[str], student: str, 
     picked = {k: v[rows] for k, v in batch.items()}
     inputs = {k: v for k, v in collate(picked).items() if k in INPUT_KEYS}
     *members, pupil = load_models([*teachers, student])
-    e, ev = cfg.ensemble, cfg.eval
+    ev = cfg.eval
     outputs = [m(inputs) for m in members]
     mixture = TrajectoryMixture.combine([o.with_temperature(ev.tau) for o in outputs])
     columns = {
@@ -58,7 +58,7 @@ def draw(cfg: Config, split: dict[str, Any], teachers: list[str], student: str, 
     }
     fig, axes = plt.subplots(len(rows), 3, figsize=(12, 4 * len(rows)), squeeze=False)
     for j, (title, full) in enumerate(columns.items()):
-        shown = reduce_modes(full, ev.num_modes, e.reduction())
+        shown = reduce_modes(full, ev.num_modes, cfg.scored_reduction())
         xy, probs = shown.mean.numpy(), shown.probs().numpy()
         for i in range(len(rows)):
             ax = axes[i, j]

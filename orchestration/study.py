@@ -156,8 +156,8 @@ def composition(cfg: Config, members: tuple[int, ...]) -> str:
 def readings(cfg: Config) -> list[Reading]:
     """Every ensemble size over its subsets (grouped by composition when the teachers are
     heterogeneous), and the full ensemble read the ablations' ways."""
-    e, ev, sc = cfg.ensemble, cfg.eval, cfg.scaling
-    how = e.reduction()
+    ev, sc = cfg.eval, cfg.scaling
+    how = cfg.scored_reduction()
     out = []
     for k in cfg.eval_sizes():
         replicas: dict[str, int] = {}

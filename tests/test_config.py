@@ -162,6 +162,7 @@ def test_every_model_preset_is_valid(name):
         ("scaling.refines=[hard]", "scaling.refines"),
         ("ensemble.refine=soft", "ensemble.refine"),
         ("ensemble.select=nms", "ensemble.select"),
+        ("eval.select=top", "eval.select"),
         ("scaling.selects=[cover,best]", "scaling.selects"),
         ("ensemble.variance=both", "ensemble.variance"),
         ("train.warmup_steps=-1", "train.warmup_steps"),

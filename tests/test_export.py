@@ -128,7 +128,7 @@ def test_the_min_ade_of_an_export_is_scored_as_evaluate_scores(tmp_path, num_mod
         models={"m": str(tmp_path / "ckpt")},
         readings=[],
         num_modes=cfg.eval.num_modes,
-        reduction=cfg.ensemble.reduction(),
+        reduction=cfg.scored_reduction(),
         best_of=0,
         womd=None,
     )

@@ -80,7 +80,8 @@ def test_study_plan_covers_every_sweep():
     assert how["ensemble-var=total#0"].variance == "total"
     assert how["ensemble-select=facility#0"].select == "facility"
     assert how["ensemble-select=facility#0"].refine == cfg.ensemble.refine  # only the picks
-    assert how["ensemble-K=8#0"] == cfg.ensemble.reduction()  # k-means by default
+    assert how["ensemble-K=8#0"] == cfg.scored_reduction()  # k-means by default
+    assert cfg.scored_reduction().select == cfg.eval.select != cfg.ensemble.select
     assert all(len(r.members) == 8 for n, r in reads.items() if not n.startswith("ensemble-K="))
 
 
