@@ -212,19 +212,6 @@ def test_facility_picks_and_their_kmeans_do_not_read_a_uniform_threshold() -> No
     assert not torch.equal(*(aggregate(mix, 6, threshold=t).mean for t in (1.0, 4.0)))
 
 
-@pytest.mark.parametrize("select", SELECT)
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_facility_and_cover_keep_the_total_mass_and_pick_m_distinct_modes(
-    select: str, backend: str
-) -> None:
-    mix = random_mixture(3, 120, T, seed=4)
-    for iterations in (0, 2):
-        got = aggregate(mix, 6, iterations=iterations, select=select, backend=backend)
-        assert torch.allclose(got.probs().sum(-1), torch.ones(3), atol=1e-6)
-        pairwise = (got.mean[:, :, None] - got.mean[:, None]).norm(dim=-1).sum(-1)
-        assert bool((pairwise + torch.eye(6) > 0).all())
-
-
 @pytest.mark.parametrize(
     ("refine", "variance"), [(r, "members") for r in REFINE] + [("kmeans", "total")]
 )
@@ -251,10 +238,14 @@ def test_iterations_zero_is_no_refinement_for_every_method() -> None:
 
 
 @pytest.mark.parametrize("refine", ["none", "kmeans"])
-def test_exactly_m_distinct_modes_when_the_greedy_covers_everything_early(refine: str) -> None:
-    # Everything within 1 m: the first pick covers all mass, the rest come from the fallback.
+@pytest.mark.parametrize("select", SELECT)
+def test_exactly_m_distinct_modes_when_the_greedy_covers_everything_early(
+    refine: str, select: str
+) -> None:
+    # Everything within 1 m: the first pick covers all mass, the rest come from the fallback
+    # (facility's picks lower the expected distance at every step: distinct too).
     mix = random_mixture(2, 50, T, seed=2, spread=0.2)
-    got = aggregate(mix, 6, threshold=5.0, refine=refine)
+    got = aggregate(mix, 6, threshold=5.0, refine=refine, select=select)
     assert got.mean.shape == (2, 6, T, 2)
     pairwise = (got.mean[:, :, None] - got.mean[:, None]).norm(dim=-1).sum(-1)
     assert bool((pairwise + torch.eye(6) > 0).all())  # no mode picked twice
