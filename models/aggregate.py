@@ -12,8 +12,9 @@ two stages:
    `select="facility"` picks by another rule (not the paper's): greedy facility location,
    each pick the mode that most lowers the input mass's expected distance (the same scaled
    distance) to its nearest pick, the first the mass's weighted medoid. It aims the picks at
-   best-of-M displacement (minADE, minFDE) rather than at covering dense neighbourhoods, and
-   the threshold only scales the distance, so it does not change the picks.
+   best-of-M displacement (minADE, minFDE) rather than at covering dense neighbourhoods; one
+   threshold for all horizons only scales the distance, so it changes neither the picks nor
+   the k-means after them (per-horizon thresholds weight the horizons and do).
 2. Refinement, `iterations` times, by `refine`; the picks are the start.
    - "kmeans" (default; the paper's "iterative refinement stage similar to KMeans clustering
      starting from the initial set of modes"): assign every input mode to its nearest centre by
@@ -68,7 +69,7 @@ whose endpoint lies within `threshold` of a kept one, repeat.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -333,7 +334,11 @@ def _kmeans_result(
 
 
 def _pick_and_assign(
-    pick, w: torch.Tensor, points: torch.Tensor, num_modes: int, num_assign: int
+    pick: Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor],
+    w: torch.Tensor,
+    points: torch.Tensor,
+    num_modes: int,
+    num_assign: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Torch backend of the picks (`pick`: `_greedy_cover` or `_facility`) and the k-means
     assignments, on weights `w [b, N]` and the float64 scaled points `[b, N, F]`: picks
@@ -494,8 +499,8 @@ def _cover_and_assign_numba(
     num_modes: int,
     num_assign: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The numba backend of `_pick_and_assign` with the cover, on the whole batch, from the means `x
-    [B, N, 2T]` (it takes the points `x[..., cols] * scale` itself)."""
+    """The numba backend of `_pick_and_assign` with the cover, on the whole batch, from the
+    means `x [B, N, 2T]` (it takes the points `x[..., cols] * scale` itself)."""
     from models import aggregate_numba  # here: numba loads (and compiles) on first use only
 
     b, n = w.shape
