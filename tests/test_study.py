@@ -1,6 +1,7 @@
 """The study's plan: which students, which ensemble readings, and how results are summarised."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -48,7 +49,7 @@ def test_study_plan_covers_every_sweep():
             "scaling.iterations=[0]",
             "scaling.refines=[em,none]",
             "scaling.variances=[total]",
-            "scaling.selects=[facility]",
+            "scaling.selects=[cover]",
         ]
     )
     plans = {p.name: p for p in students(cfg)}
@@ -78,8 +79,8 @@ def test_study_plan_covers_every_sweep():
         and how["ensemble-refine=none#0"].refine == "none"
     )
     assert how["ensemble-var=total#0"].variance == "total"
-    assert how["ensemble-select=facility#0"].select == "facility"
-    assert how["ensemble-select=facility#0"].refine == cfg.ensemble.refine  # only the picks
+    # the default reading's picks are facility's: the ablation reads the targets' cover
+    assert how["ensemble-select=cover#0"] == replace(cfg.scored_reduction(), select="cover")
     assert how["ensemble-K=8#0"] == cfg.scored_reduction()  # k-means by default
     assert cfg.scored_reduction().select == cfg.eval.select != cfg.ensemble.select
     assert all(len(r.members) == 8 for n, r in reads.items() if not n.startswith("ensemble-K="))
