@@ -38,7 +38,6 @@ from orchestration.run import data_dir
 from orchestration.teachers import data_stats
 from orchestration.training import TARGET_KEYS, optimizer, step, validate
 from scenes.shards import iter_batches
-from scenes.stats import fan_means
 
 COLUMNS = [*INPUT_KEYS, *TARGET_KEYS]
 OLD_LR = 1e-3  # the old recipe's learning rate (and no warm-up)
@@ -49,12 +48,10 @@ class _Absolute(Wayformer):
 
     def forward(self, batch: dict[str, torch.Tensor]) -> TrajectoryMixture:
         out = super().forward(batch)
-        now = batch["hist_xy"][:, -1], batch["hist_vel"][:, -1]
-        prior = fan_means(*now, self.fan_speed, self.fan_turn, self.stats.dt, self.sizes.future)
-        return TrajectoryMixture(out.logits, out.mean - prior, out.log_std)
+        return TrajectoryMixture(out.logits, out.mean - self.prior(batch), out.log_std)
 
 
-def _curve(model, lr, warmup, cfg, paths, val, steps, every) -> tuple[list, float]:
+def train_curve(model, lr, warmup, cfg, paths, val, steps, every) -> tuple[list, float]:
     t = cfg.train
     opt, schedule = optimizer(model, lr, t.weight_decay, warmup, steps)
     points, done, cpu, epoch = [], 0, 0.0, 0
@@ -116,7 +113,7 @@ def main() -> None:
         cls, sc, lr, warmup = recipes[name]
         print(f"{name}: lr {lr:g}, warm-up {warmup}", flush=True)
         torch.manual_seed(cfg.seed)
-        curves[name] = _curve(cls(model_cfg, sizes, sc), lr, warmup, cfg, paths, val,
+        curves[name] = train_curve(cls(model_cfg, sizes, sc), lr, warmup, cfg, paths, val,
                               args.steps, args.every)  # fmt: skip
 
     print("\n| model | steps | minADE | minFDE |\n|---|---|---|---|")

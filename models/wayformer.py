@@ -272,14 +272,19 @@ class Wayformer(nn.Module):
         latents = self.encoder[0](self.latents.expand(b, -1, -1), tokens, mask)
         for block in self.encoder[1:]:
             latents = block(latents)
-        now = batch["hist_xy"][:, -1], batch["hist_vel"][:, -1]
-        prior = fan_means(*now, self.fan_speed, self.fan_turn, self.stats.dt, self.sizes.future)
+        prior = self.prior(batch)
         scale = self.residual_scale[:, None]  # [T, 1]
         queries = self.mode_queries.split(self.config.num_modes)
         heads = [
             head(q, latents, prior, scale) for head, q in zip(self.decoders, queries, strict=True)
         ]
         return heads[0] if len(heads) == 1 else TrajectoryMixture.combine(heads)
+
+    def prior(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The kinematic prior `[B, N, T, 2]` the means are a residual on: the dataset's
+        velocity fan from the target's current position and velocity (one head's N modes)."""
+        now = batch["hist_xy"][:, -1], batch["hist_vel"][:, -1]
+        return fan_means(*now, self.fan_speed, self.fan_turn, self.stats.dt, self.sizes.future)
 
     def heads(self, output: TrajectoryMixture) -> list[TrajectoryMixture]:
         """The E heads' own mixtures `[B]` of N modes from this model's `output` (a

@@ -272,3 +272,21 @@ def test_map_tokens_equal_the_plain_formula_in_value_and_gradient() -> None:
     assert len(fast_grads) == len(plain_grads) == 5  # both map layers and the type embedding
     for a, b in zip(fast_grads, plain_grads, strict=True):
         assert torch.allclose(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_means_are_the_prior_plus_the_residual() -> None:
+    # A residual head that outputs zero predicts the fan itself (what bench_residual_shrink
+    # reads as alpha 0); a still target's prior stays where it stands, in every mode.
+    model = _model("tiny")
+    batch = random_batch(SIZES["full"], 3)
+    batch["hist_vel"][1, -1] = 0.0
+    last = model.decoders[0].traj_head[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        out, prior = model(batch), model.prior(batch)
+    assert prior.shape == out.mean.shape
+    assert torch.equal(out.mean, prior)
+    still = batch["hist_xy"][1, -1].expand_as(prior[1])
+    assert torch.allclose(prior[1], still)
+    assert not torch.allclose(prior[0], batch["hist_xy"][0, -1].expand_as(prior[0]))
