@@ -1,0 +1,104 @@
+"""How much of a learned residual carries over to an unseen ETH/UCY scene.
+
+    python -m benchmarks.bench_residual_shrink [--scenes hotel zara1] [--steps 880]
+        [--role teacher] [key=value ...]     # run config overrides on top of the preset
+
+Our models predict each mode's mean as the velocity fan's trajectory plus a learned residual
+(`Wayformer.prior`). On leave-one-out ETH/UCY the learned rows lose to the fan on some held-out
+scenes although they beat it on the held-in val split. This benchmark reads that gap as a
+question about the residual: for each held-out scene it trains one model of `--role` in this
+process (the preset's loss, optimizer and schedule, as `bench_learning` does), then scales the
+residual by alpha (0: the fan itself, 1: the model as trained) and prints the best-of-20 ADE /
+FDE on val (held-in scenes) and on test (the held-out scene), with the fitted 20-mode fan.
+
+It chooses nothing: alpha is not a setting of the project. If val's best alpha is also test's,
+a val-chosen shrinkage would transfer; if test wants a smaller one, the residual has learned
+something about the held-in scenes that the unseen one does not share.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from benchmarks.bench_learning import COLUMNS, train_curve
+from metrics.displacement import min_ade, min_fde
+from models.wayformer import Wayformer
+from orchestration.config import load
+from orchestration.physics import fit_models, train_rows
+from orchestration.prepare import prepare
+from orchestration.run import data_dir
+from orchestration.teachers import data_stats
+from scenes.shards import iter_batches
+
+ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+def _best_of(means: list[torch.Tensor], batches: list[dict]) -> tuple[float, float]:
+    """Mean best-of-N ADE / FDE of `means [B, N, T, 2]` against each batch's future."""
+    pairs = list(zip(means, batches, strict=True))
+    ade = torch.cat([min_ade(m, b["fut_xy"], b["fut_valid"]) for m, b in pairs])
+    fde = torch.cat([min_fde(m, b["fut_xy"], b["fut_valid"]) for m, b in pairs])
+    return float(ade.nanmean()), float(fde.nanmean())
+
+
+def scene_rows(scene: str, role: str, steps: int, overrides: list[str], output: str) -> dict:
+    """Best-of-20 ADE / FDE per split, of the fan and of the model at each alpha, with `scene`
+    held out."""
+    cfg = load(["preset=study_eth_ucy", f"data.scene={scene}", f"output={output}", *overrides])
+    manifest = prepare(cfg, data_dir(cfg))
+    shards = manifest["splits"]
+    paths = [s["path"] for s in shards["train"]["shards"]]
+    splits = {
+        sp: list(iter_batches([s["path"] for s in shards[sp]["shards"]], 256, COLUMNS))
+        for sp in ("val", "test")
+    }
+    stats = data_stats(manifest)
+    fan = fit_models(cfg, stats, train_rows(manifest))[f"cv-fan-{cfg.eval.best_of}#0"]
+    torch.manual_seed(cfg.seed)
+    model = Wayformer(cfg.model if role == "teacher" else cfg.student, cfg.data.sizes(), stats)
+    t = cfg.train
+    n = shards["train"]["examples"]
+    print(f"{scene}: {n} train examples, {role}, {steps} steps", flush=True)
+    train_curve(model, t.lr_of(role), t.warmup_steps, cfg, paths, splits["val"], steps, steps)
+    model.eval()
+    rows: dict = {}
+    with torch.no_grad():
+        for sp, batches in splits.items():
+            rows[(sp, "fan")] = _best_of([fan(b).mean for b in batches], batches)
+            pairs = []
+            for b in batches:
+                mean, prior = model(b).mean, model.prior(b)
+                pairs.append((mean, prior.repeat(1, mean.shape[1] // prior.shape[1], 1, 1)))
+            for a in ALPHAS:
+                rows[(sp, a)] = _best_of([p + a * (m - p) for m, p in pairs], batches)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenes", nargs="+", default=["eth", "hotel", "univ", "zara1", "zara2"])
+    parser.add_argument("--steps", type=int, default=880)  # the preset's 2 epochs, ~440 each
+    parser.add_argument("--role", default="teacher", choices=["teacher", "student"])
+    parser.add_argument("--output", default="runs/bench-residual-shrink")
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    table = {
+        s: scene_rows(s, args.role, args.steps, args.overrides, args.output) for s in args.scenes
+    }
+    cols = ["fan-20", *(f"alpha {a:g}" for a in ALPHAS)]
+    print("\nbest-of-20 ADE / FDE [m]; alpha scales the learned residual (0: the fan's own modes)")
+    print("\n| held out | split | " + " | ".join(cols) + " |\n|---|---|" + "---|" * len(cols))
+    for scene, rows in table.items():
+        for sp in ("val", "test"):
+            cells = [rows[(sp, "fan")], *(rows[(sp, a)] for a in ALPHAS)]
+            best = min(range(1, len(cells)), key=lambda i: cells[i][0])
+            text = [f"{a:.3f} / {f:.3f}" for a, f in cells]
+            text[best] = f"**{text[best]}**"
+            print(f"| {scene} | {sp} | " + " | ".join(text) + " |")
+
+
+if __name__ == "__main__":
+    main()
