@@ -52,6 +52,8 @@ class _Absolute(Wayformer):
 
 
 def train_curve(model, lr, warmup, cfg, paths, val, steps, every) -> tuple[list, float]:
+    """Trains `model` in place for `steps` on the shards `paths` (the run's GT loss, optimizer
+    and schedule); returns (step, val minADE, val minFDE) every `every` steps, and examples/s."""
     t = cfg.train
     opt, schedule = optimizer(model, lr, t.weight_decay, warmup, steps)
     points, done, cpu, epoch = [], 0, 0.0, 0
