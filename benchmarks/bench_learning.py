@@ -51,6 +51,15 @@ class _Absolute(Wayformer):
         return TrajectoryMixture(out.logits, out.mean - self.prior(batch), out.log_std)
 
 
+def mean_min_ade_fde(means: list[torch.Tensor], batches: list[dict]) -> tuple[float, float]:
+    """minADE / minFDE of `means [B, N, T, 2]` against each batch's future, averaged over every
+    row of `batches` (rows without a valid last step left out of minFDE)."""
+    pairs = list(zip(means, batches, strict=True))
+    ade = torch.cat([min_ade(m, b["fut_xy"], b["fut_valid"]) for m, b in pairs])
+    fde = torch.cat([min_fde(m, b["fut_xy"], b["fut_valid"]) for m, b in pairs])
+    return float(ade.nanmean()), float(fde.nanmean())
+
+
 def train_curve(model, lr, warmup, cfg, paths, val, steps, every) -> tuple[list, float]:
     """Trains `model` in place for `steps` on the shards `paths` (the run's GT loss, optimizer
     and schedule); returns (step, val minADE, val minFDE) every `every` steps, and examples/s."""
@@ -102,10 +111,7 @@ def main() -> None:
     floor = {}
     for name, model in fit_models(cfg, stats, train_rows(manifest)).items():
         if name.startswith(("constant-velocity", "cv-fan#")):
-            pred = [(model(b), b) for b in val]
-            ade = torch.cat([min_ade(p.mean, b["fut_xy"], b["fut_valid"]) for p, b in pred])
-            fde = torch.cat([min_fde(p.mean, b["fut_xy"], b["fut_valid"]) for p, b in pred])
-            floor[name.split("#")[0]] = (float(ade.nanmean()), float(fde.nanmean()))
+            floor[name.split("#")[0]] = mean_min_ade_fde([model(b).mean for b in val], val)
     curves = {}
     recipes = {
         "old": (_Absolute, unit, OLD_LR, 0),

@@ -22,8 +22,7 @@ import argparse
 
 import torch
 
-from benchmarks.bench_learning import COLUMNS, train_curve
-from metrics.displacement import min_ade, min_fde
+from benchmarks.bench_learning import COLUMNS, mean_min_ade_fde, train_curve
 from models.wayformer import Wayformer
 from orchestration.config import load
 from orchestration.physics import fit_models, train_rows
@@ -33,14 +32,6 @@ from orchestration.teachers import data_stats
 from scenes.shards import iter_batches
 
 ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0)
-
-
-def _best_of(means: list[torch.Tensor], batches: list[dict]) -> tuple[float, float]:
-    """Mean best-of-N ADE / FDE of `means [B, N, T, 2]` against each batch's future."""
-    pairs = list(zip(means, batches, strict=True))
-    ade = torch.cat([min_ade(m, b["fut_xy"], b["fut_valid"]) for m, b in pairs])
-    fde = torch.cat([min_fde(m, b["fut_xy"], b["fut_valid"]) for m, b in pairs])
-    return float(ade.nanmean()), float(fde.nanmean())
 
 
 def scene_rows(scene: str, role: str, steps: int, overrides: list[str], output: str) -> dict:
@@ -66,13 +57,13 @@ def scene_rows(scene: str, role: str, steps: int, overrides: list[str], output: 
     rows: dict = {}
     with torch.no_grad():
         for sp, batches in splits.items():
-            rows[(sp, "fan")] = _best_of([fan(b).mean for b in batches], batches)
+            rows[(sp, "fan")] = mean_min_ade_fde([fan(b).mean for b in batches], batches)
             pairs = []
             for b in batches:
                 mean, prior = model(b).mean, model.prior(b)
                 pairs.append((mean, prior.repeat(1, mean.shape[1] // prior.shape[1], 1, 1)))
             for a in ALPHAS:
-                rows[(sp, a)] = _best_of([p + a * (m - p) for m, p in pairs], batches)
+                rows[(sp, a)] = mean_min_ade_fde([p + a * (m - p) for m, p in pairs], batches)
     return rows
 
 
