@@ -425,18 +425,22 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
     },
-    # The scaling study of the README on the synthetic world: K=8 CPU teachers of 4,760 steps
-    # at lr 2e-3 on 3,000 scenes (learning curves: 6,400 train examples at 0.68x the fan after
-    # 2,400 steps at 4e-3, 14,400 at 0.61x; these 21,552 at 0.55x after 4,800 steps at 2e-3,
-    # 0.63x at 4e-3: README), students and baselines of 680 steps at 4e-3,
-    # students from 1, 4 and 8 teachers, two seeds of every main student and of the baseline,
-    # each ensemble size over 4 teacher subsets, and the appendix's ablations (aggregation:
-    # iterations, refinement, variance, the cover's picks; no threshold sweep: the default
-    # reading's facility picks do not read it).
+    # The scaling study of the README on the synthetic world: K=8 CPU teachers of 6 modes and
+    # 4,760 steps at lr 2e-3 on 3,000 scenes (learning curves: 6,400 train examples at 0.68x the
+    # fan after 2,400 steps at 4e-3, 14,400 at 0.61x; these 21,552 at 0.55x after 4,800 steps at
+    # 2e-3, 0.63x at 4e-3: README), students and baselines on the teachers' schedule (at a
+    # seventh of it, stop 32, "what the student keeps" was read across budgets; at stop 33 the
+    # baseline beat students of 16-mode teachers at equal budget), students from 1, 4 and 8
+    # teachers, two seeds of every main student and of the baseline, each ensemble size over 4
+    # teacher subsets, and the appendix's ablations (aggregation: iterations, refinement,
+    # variance, the cover's picks; no threshold sweep: the default reading's facility picks do
+    # not read it). 6 teacher modes, not cpu_teacher's 16: at this budget 16 GT-trained modes
+    # read at 6 were 0.19 m worse in minADE than 6 trained as 6 (stop 34, README).
     "study": {
         "K": 8,
         "data": {"num_scenes": 3000},
-        "train": {"epochs": 14, "student_epochs": 2, "teacher_lr": 2e-3},
+        "model": {"num_modes": 6},
+        "train": {"epochs": 14, "student_epochs": 0, "lr": 2e-3},
         "distill": {"from_sizes": [1, 4, 8]},
         "scaling": {
             "sizes": [1, 2, 4, 8],

@@ -88,15 +88,12 @@ def test_students_train_their_own_epochs_and_a_model_keeps_its_key_whichever_fie
     assert [cfg.train.epochs_of(r) for r in roles] == [cfg.train.epochs, 3, 3]
     assert cfg.train.epochs > 3  # the default run gives its teachers the longer schedule
     assert [load(["train.student_epochs=0"]).train.epochs_of(r) for r in roles] == [4, 4, 4]
-    for preset in ("tiny", "study_eth_ucy"):  # one schedule for every model there
+    for preset in ("tiny", "study", "study_eth_ucy"):  # one schedule for every model there
         t = load([f"preset={preset}"]).train
         assert t.epochs_of("student") == t.epochs_of("teacher") == t.epochs
-    study = load(["preset=study"]).train  # the study's teachers train longer, as the default's
-    assert study.epochs_of("teacher") > study.epochs_of("student") == study.epochs_of("baseline")
-    # ... and at a lower rate, the students at the default's
-    assert (
-        study.lr_of("teacher") < study.lr_of("student") == study.lr_of("baseline") == cfg.train.lr
-    )
+        assert t.lr_of("student") == t.lr_of("teacher") == t.lr
+    slow = load(["train.teacher_lr=1e-3"]).train  # teachers alone at their own rate
+    assert [slow.lr_of(r) for r in roles] == [1e-3, cfg.train.lr, cfg.train.lr]
     assert [cfg.train.lr_of(r) for r in roles] == [cfg.train.lr] * 3  # the default: one rate
 
     def key(role: str, *overrides: str) -> str:
