@@ -49,10 +49,10 @@ student:
   ensemble_heads: 1
 train:
   epochs: 14
-  student_epochs: 14
+  student_epochs: 0
   batch_size: 64
   lr: 0.002
-  teacher_lr: 0.002
+  teacher_lr: 0.0
   warmup_steps: 100
   weight_decay: 0.01
   grad_clip: 0.25
@@ -86,6 +86,8 @@ distill:
   w_var: 0.5
   num_samples: 16
   from_sizes:
+  - 1
+  - 4
   - 8
   temper_student: true
 eval:
