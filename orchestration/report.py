@@ -20,6 +20,8 @@ import matplotlib
 matplotlib.use("Agg")  # files only: no display on servers or in CI
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
 from orchestration.evaluate import CLASSES, PER_CLASS
 from orchestration.physics import GROUPS as PHYSICS
@@ -207,6 +209,19 @@ def _floor(summary: Summary) -> list[str]:
     return [g for g in summary if is_physics(g) and not g.startswith("anchors")]
 
 
+def log_axis(ax: Axes) -> None:
+    """A log x axis labelled in plain numbers (0.2, 0.5, 1, 2) as densely as its span allows; call
+    after plotting. Rel-FLOPs span one or two decades, where matplotlib's default labels the minor
+    ticks in scientific notation and the labels run into each other."""
+    ax.set_xscale("log")
+    lo, hi = ax.get_xlim()
+    decades = math.log10(hi / lo) if lo > 0 and hi > lo else 1.0
+    subs = (1.0, 2.0, 5.0) if decades <= 1.5 else (1.0, 3.0) if decades <= 2.5 else (1.0,)
+    ax.xaxis.set_major_locator(LogLocator(base=10, subs=subs))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+
+
 def plot(results: Results, path: Path, num_teachers: int) -> None:
     """The paper's figure: each metric vs rel-FLOPs (log x, top) and vs K (bottom); ensembles
     orange, students green, the baseline grey, single teachers as faint orange dots; error bars
@@ -258,7 +273,8 @@ def plot(results: Results, path: Path, num_teachers: int) -> None:
             ax.plot(
                 [1.0] * len(singles), singles, "o", color=ORANGE, alpha=0.3, label="single teacher"
             )
-            ax.set_xscale("log" if row == 0 else "linear")
+            if row == 0:
+                log_axis(ax)
             ax.set_xlabel("rel-FLOPs" if row == 0 else "K (teachers)")
             ax.set_title(f"{title} ({'lower' if lower else 'higher'} is better)", fontsize=9)
             ax.grid(alpha=0.3)

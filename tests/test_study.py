@@ -1,5 +1,6 @@
 """The study's plan: which students, which ensemble readings, and how results are summarised."""
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -8,7 +9,7 @@ import pytest
 
 from orchestration.config import load
 from orchestration.qualitative import pick
-from orchestration.report import summarise, tables
+from orchestration.report import log_axis, summarise, tables
 from orchestration.study import group_of, readings, students, subsets
 
 
@@ -103,6 +104,29 @@ def test_summary_is_mean_and_sd_over_replicas():
     assert "| teacher | 2 | 2.000 ± 1.000 |" in md
     assert "**Temperature" in md and "**Mapping" not in md
     assert group_of("student-MT=16-NS=6-1:1#3") == "student-MT=16-NS=6-1:1"
+
+
+@pytest.mark.parametrize("lo,hi", [(0.37, 1.0), (0.115, 8.0), (0.05, 30.0)])
+def test_rel_flops_axis_labels_are_plain_and_apart(lo, hi):
+    # one panel of scaling.png: the default log axis labelled every minor tick as 4x10^-1, 2x10^0
+    # and the labels ran into each other over this span
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(3.2, 3.2))
+    ax.plot([lo, hi], [0, 1])
+    log_axis(ax)
+    fig.canvas.draw()
+    left, right = ax.get_xlim()
+    shown = [
+        t
+        for t in ax.xaxis.get_major_ticks() + ax.xaxis.get_minor_ticks()
+        if left <= t.get_loc() <= right and t.label1.get_visible() and t.label1.get_text()
+    ]
+    texts = [t.label1.get_text() for t in shown]
+    plt.close(fig)
+    assert len(texts) >= 2 and all(float(x) > 0 for x in texts), texts
+    boxes = sorted((t.label1.get_window_extent() for t in shown), key=lambda b: b.x0)
+    assert all(a.x1 < b.x0 for a, b in itertools.pairwise(boxes)), texts
 
 
 def test_qualitative_pick_spreads_over_scenarios():
