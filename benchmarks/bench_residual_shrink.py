@@ -1,7 +1,7 @@
 """How much of a learned residual carries over to an unseen ETH/UCY scene.
 
     python -m benchmarks.bench_residual_shrink [--scenes hotel zara1] [--steps 880]
-        [--role teacher] [key=value ...]     # run config overrides on top of the preset
+        [--role teacher] [--nested] [key=value ...]   # run config overrides on the preset
 
 Our models predict each mode's mean as the velocity fan's trajectory plus a learned residual
 (`Wayformer.prior`). On leave-one-out ETH/UCY the learned rows lose to the fan on some held-out
@@ -11,20 +11,29 @@ process (the preset's loss, optimizer and schedule, as `bench_learning` does), t
 residual by alpha (0: the fan itself, 1: the model as trained) and prints the best-of-20 ADE /
 FDE on val (held-in scenes) and on test (the held-out scene), with the fitted 20-mode fan.
 
-It chooses nothing: alpha is not a setting of the project. If val's best alpha is also test's,
-a val-chosen shrinkage would transfer; if test wants a smaller one, the residual has learned
-something about the held-in scenes that the unseen one does not share.
+Without `--nested` it chooses nothing: alpha is not a setting of the project. If val's best
+alpha is also test's, a val-chosen shrinkage would transfer; if test wants a smaller one, the
+residual has learned something about the held-in scenes that the unseen one does not share.
+
+`--nested` chooses alpha the honest way, with no look at the held-out scene: for each held-out
+scene it also holds out each of the four training scenes in turn (one model per inner fold,
+trained on the other three plus zara03 and uni_examples, which are always train), reads every
+alpha on the inner scene, and takes the alpha with the best mean best-of-20 ADE over the four
+inner scenes. It then prints the held-out scene's test row at that alpha beside the fan's. The
+inner folds' data are symlinks to the samples in a temporary folder (nothing is copied).
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
+from pathlib import Path
 
 import torch
 
 from benchmarks.bench_learning import COLUMNS, mean_min_ade_fde, train_curve
 from models.wayformer import Wayformer
-from orchestration.config import load
+from orchestration.config import ETH_UCY_SCENES, load
 from orchestration.physics import fit_models, train_rows
 from orchestration.prepare import prepare
 from orchestration.run import data_dir
@@ -32,12 +41,25 @@ from orchestration.teachers import data_stats
 from scenes.shards import iter_batches
 
 ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0)
+# the files of each scene in the released leave-one-out folders (names start with these)
+FILES = {
+    "eth": ("biwi_eth",),
+    "hotel": ("biwi_hotel",),
+    "univ": ("students001", "students003"),
+    "zara1": ("crowds_zara01",),
+    "zara2": ("crowds_zara02",),
+}
 
 
-def scene_rows(scene: str, role: str, steps: int, overrides: list[str], output: str) -> dict:
+def scene_rows(
+    scene: str, role: str, steps: int, overrides: list[str], output: str, root: str = ""
+) -> dict:
     """Best-of-20 ADE / FDE per split, of the fan and of the model at each alpha, with `scene`
-    held out."""
-    cfg = load(["preset=study_eth_ucy", f"data.scene={scene}", f"output={output}", *overrides])
+    held out (under `root`/`scene`, or the samples' leave-one-out folders)."""
+    data = [f"data.root={root}"] if root else []
+    cfg = load(
+        ["preset=study_eth_ucy", f"data.scene={scene}", f"output={output}", *data, *overrides]
+    )
     manifest = prepare(cfg, data_dir(cfg))
     shards = manifest["splits"]
     paths = [s["path"] for s in shards["train"]["shards"]]
@@ -67,15 +89,48 @@ def scene_rows(scene: str, role: str, steps: int, overrides: list[str], output: 
     return rows
 
 
+def inner_folds(outer: Path, into: Path) -> list[str]:
+    """Leave-one-out folders inside `outer`'s training scenes, as symlinks under `into`: for each
+    inner scene, `<inner>/test` holds its train and val files, `train` and `val` the others'."""
+    inners = [s for s in ETH_UCY_SCENES if s != outer.name]
+    for inner in inners:
+        for split in ("train", "val", "test"):
+            (into / inner / split).mkdir(parents=True)
+        for split in ("train", "val"):
+            for f in sorted((outer / split).glob("*.txt")):
+                mine = f.name.startswith(FILES[inner])
+                (into / inner / ("test" if mine else split) / f.name).symlink_to(f.resolve())
+    return inners
+
+
+def nested(scene: str, role: str, steps: int, overrides: list[str], output: str) -> dict:
+    """The alpha that the inner folds of held-out `scene` choose, their rows, and `scene`'s own."""
+    root = load(["preset=study_eth_ucy"]).data.root
+    with tempfile.TemporaryDirectory() as tmp:
+        inners = inner_folds(Path(root) / scene, Path(tmp))
+        rows = {
+            s: scene_rows(s, role, steps, overrides, f"{output}/inner-{scene}", tmp) for s in inners
+        }
+    choice = min(ALPHAS, key=lambda a: sum(r[("test", a)][0] for r in rows.values()))
+    outer = scene_rows(scene, role, steps, overrides, output)
+    return {"alpha": choice, "inner": rows, "outer": outer}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", nargs="+", default=["eth", "hotel", "univ", "zara1", "zara2"])
     parser.add_argument("--steps", type=int, default=880)  # the preset's 2 epochs, ~440 each
     parser.add_argument("--role", default="teacher", choices=["teacher", "student"])
     parser.add_argument("--output", default="runs/bench-residual-shrink")
+    parser.add_argument("--nested", action="store_true", help="choose alpha on inner folds")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.nested:
+        print_nested(
+            {s: nested(s, args.role, args.steps, args.overrides, args.output) for s in args.scenes}
+        )
+        return
     table = {
         s: scene_rows(s, args.role, args.steps, args.overrides, args.output) for s in args.scenes
     }
@@ -89,6 +144,32 @@ def main() -> None:
             text = [f"{a:.3f} / {f:.3f}" for a, f in cells]
             text[best] = f"**{text[best]}**"
             print(f"| {scene} | {sp} | " + " | ".join(text) + " |")
+
+
+def print_nested(table: dict) -> None:
+    """The inner folds' mean row per alpha, the chosen alpha, and the held-out test against the
+    fan."""
+    print("\nbest-of-20 ADE / FDE [m]: inner folds (mean over 4 inner held-out scenes) and the")
+    print("held-out scene's test at the alpha the inner folds chose\n")
+    cols = ["fan-20", *(f"alpha {a:g}" for a in ALPHAS)]
+    print(
+        "| held out | read on | chosen | "
+        + " | ".join(cols)
+        + " |\n|---|---|---|"
+        + "---|" * len(cols)
+    )
+    for scene, t in table.items():
+        inner = t["inner"].values()
+        cells = [
+            tuple(sum(r[("test", k)][i] for r in inner) / len(inner) for i in (0, 1))
+            for k in ("fan", *ALPHAS)
+        ]
+        text = [f"{a:.3f} / {f:.3f}" for a, f in cells]
+        print(f"| {scene} | inner test (4) | {t['alpha']:g} | " + " | ".join(text) + " |")
+        out = [t["outer"][("test", k)] for k in ("fan", *ALPHAS)]
+        text = [f"{a:.3f} / {f:.3f}" for a, f in out]
+        text[1 + ALPHAS.index(t["alpha"])] = f"**{text[1 + ALPHAS.index(t['alpha'])]}**"
+        print(f"| {scene} | test | {t['alpha']:g} | " + " | ".join(text) + " |")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,8 @@ from dataclasses import replace
 import pytest
 import ray
 
-from orchestration.config import load
+from benchmarks.bench_residual_shrink import FILES, inner_folds
+from orchestration.config import ETH_UCY_SCENES, load
 from orchestration.loo import average, best_of_table, loo
 
 
@@ -23,6 +24,26 @@ def test_average_is_over_scenes_and_keeps_common_cells():
     assert "| eth |  |" in table  # no FDE: no cell
     lines = table.splitlines()
     assert lines[0] == "| scene | teacher ADE / FDE |" and lines[-1].startswith("| AVG |")
+
+
+@pytest.mark.parametrize("outer", ["hotel", "univ"])
+def test_inner_folds_hold_out_each_training_scene_and_nothing_else(shared_data, tmp_path, outer):
+    # the nested choice of the residual's shrinkage must never see the outer held-out scene,
+    # and each inner fold must test on exactly its own scene's files
+    src = shared_data / "eth_ucy" / outer
+    inners = inner_folds(src, tmp_path)
+    assert sorted(inners) == sorted(set(ETH_UCY_SCENES) - {outer})
+    given = sorted(f.name for sp in ("train", "val") for f in (src / sp).glob("*.txt"))
+    for inner in inners:
+        split = {
+            sp: sorted(f.name for f in (tmp_path / inner / sp).iterdir())
+            for sp in ("train", "val", "test")
+        }
+        assert sorted(f for files in split.values() for f in files) == given  # each file once
+        assert split["test"] and all(f.startswith(FILES[inner]) for f in split["test"])
+        assert not any(f.startswith(FILES[inner]) for f in split["train"] + split["val"])
+        assert not any(f.startswith(FILES[outer]) for f in given)
+        assert all(f.resolve().parent.parent == src.resolve() for f in (tmp_path / inner).glob("*/*"))
 
 
 @pytest.fixture()
