@@ -43,7 +43,8 @@ def test_inner_folds_hold_out_each_training_scene_and_nothing_else(shared_data, 
         assert split["test"] and all(f.startswith(FILES[inner]) for f in split["test"])
         assert not any(f.startswith(FILES[inner]) for f in split["train"] + split["val"])
         assert not any(f.startswith(FILES[outer]) for f in given)
-        assert all(f.resolve().parent.parent == src.resolve() for f in (tmp_path / inner).glob("*/*"))
+        links = (tmp_path / inner).glob("*/*")
+        assert all(f.resolve().parent.parent == src.resolve() for f in links)
 
 
 @pytest.fixture()
