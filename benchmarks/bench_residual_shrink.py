@@ -105,7 +105,7 @@ def inner_folds(outer: Path, into: Path) -> list[str]:
 
 def nested(scene: str, role: str, steps: int, overrides: list[str], output: str) -> dict:
     """The alpha that the inner folds of held-out `scene` choose, their rows, and `scene`'s own."""
-    root = load(["preset=study_eth_ucy"]).data.root
+    root = load(["preset=study_eth_ucy", *overrides]).data.root
     with tempfile.TemporaryDirectory() as tmp:
         inners = inner_folds(Path(root) / scene, Path(tmp))
         rows = {
@@ -114,6 +114,40 @@ def nested(scene: str, role: str, steps: int, overrides: list[str], output: str)
     choice = min(ALPHAS, key=lambda a: sum(r[("test", a)][0] for r in rows.values()))
     outer = scene_rows(scene, role, steps, overrides, output)
     return {"alpha": choice, "inner": rows, "outer": outer}
+
+
+def _cells(rows: dict, split: str) -> list[tuple[float, float]]:
+    """ADE / FDE of the fan, then of each alpha, on `split`."""
+    return [rows[(split, k)] for k in ("fan", *ALPHAS)]
+
+
+def _header(lead: list[str]) -> str:
+    cols = [*lead, "fan-20", *(f"alpha {a:g}" for a in ALPHAS)]
+    return "| " + " | ".join(cols) + " |\n|" + "---|" * len(cols)
+
+
+def _row(lead: list[str], cells: list[tuple[float, float]], bold: int) -> str:
+    text = [f"{a:.3f} / {f:.3f}" for a, f in cells]
+    text[bold] = f"**{text[bold]}**"
+    return "| " + " | ".join([*lead, *text]) + " |"
+
+
+def print_nested(table: dict) -> None:
+    """Per held-out scene: the inner folds' mean per alpha, and the held-out test, each with the
+    chosen alpha in bold."""
+    print("\nbest-of-20 ADE / FDE [m]: the mean over the inner folds' held-out scenes, and the")
+    print("held-out scene's test; in bold, the alpha the inner folds chose\n")
+    print(_header(["held out", "read on", "chosen"]))
+    for scene, t in table.items():
+        inner = [_cells(r, "test") for r in t["inner"].values()]
+        mean = [
+            tuple(sum(v) / len(v) for v in zip(*col, strict=True))
+            for col in zip(*inner, strict=True)
+        ]
+        bold = 1 + ALPHAS.index(t["alpha"])
+        lead = [scene, f"inner test ({len(inner)})", f"{t['alpha']:g}"]
+        print(_row(lead, mean, bold))
+        print(_row([scene, "test", f"{t['alpha']:g}"], _cells(t["outer"], "test"), bold))
 
 
 def main() -> None:
@@ -134,42 +168,13 @@ def main() -> None:
     table = {
         s: scene_rows(s, args.role, args.steps, args.overrides, args.output) for s in args.scenes
     }
-    cols = ["fan-20", *(f"alpha {a:g}" for a in ALPHAS)]
     print("\nbest-of-20 ADE / FDE [m]; alpha scales the learned residual (0: the fan's own modes)")
-    print("\n| held out | split | " + " | ".join(cols) + " |\n|---|---|" + "---|" * len(cols))
+    print("\n" + _header(["held out", "split"]))
     for scene, rows in table.items():
         for sp in ("val", "test"):
-            cells = [rows[(sp, "fan")], *(rows[(sp, a)] for a in ALPHAS)]
+            cells = _cells(rows, sp)
             best = min(range(1, len(cells)), key=lambda i: cells[i][0])
-            text = [f"{a:.3f} / {f:.3f}" for a, f in cells]
-            text[best] = f"**{text[best]}**"
-            print(f"| {scene} | {sp} | " + " | ".join(text) + " |")
-
-
-def print_nested(table: dict) -> None:
-    """The inner folds' mean row per alpha, the chosen alpha, and the held-out test against the
-    fan."""
-    print("\nbest-of-20 ADE / FDE [m]: inner folds (mean over 4 inner held-out scenes) and the")
-    print("held-out scene's test at the alpha the inner folds chose\n")
-    cols = ["fan-20", *(f"alpha {a:g}" for a in ALPHAS)]
-    print(
-        "| held out | read on | chosen | "
-        + " | ".join(cols)
-        + " |\n|---|---|---|"
-        + "---|" * len(cols)
-    )
-    for scene, t in table.items():
-        inner = t["inner"].values()
-        cells = [
-            tuple(sum(r[("test", k)][i] for r in inner) / len(inner) for i in (0, 1))
-            for k in ("fan", *ALPHAS)
-        ]
-        text = [f"{a:.3f} / {f:.3f}" for a, f in cells]
-        print(f"| {scene} | inner test (4) | {t['alpha']:g} | " + " | ".join(text) + " |")
-        out = [t["outer"][("test", k)] for k in ("fan", *ALPHAS)]
-        text = [f"{a:.3f} / {f:.3f}" for a, f in out]
-        text[1 + ALPHAS.index(t["alpha"])] = f"**{text[1 + ALPHAS.index(t['alpha'])]}**"
-        print(f"| {scene} | test | {t['alpha']:g} | " + " | ".join(text) + " |")
+            print(_row([scene, sp], cells, best))
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ def test_inner_folds_hold_out_each_training_scene_and_nothing_else(shared_data, 
     inners = inner_folds(src, tmp_path)
     assert sorted(inners) == sorted(set(ETH_UCY_SCENES) - {outer})
     given = sorted(f.name for sp in ("train", "val") for f in (src / sp).glob("*.txt"))
+    assert given and not any(f.startswith(FILES[outer]) for f in given)  # FILES names the scenes
     for inner in inners:
         split = {
             sp: sorted(f.name for f in (tmp_path / inner / sp).iterdir())
@@ -42,7 +43,6 @@ def test_inner_folds_hold_out_each_training_scene_and_nothing_else(shared_data, 
         assert sorted(f for files in split.values() for f in files) == given  # each file once
         assert split["test"] and all(f.startswith(FILES[inner]) for f in split["test"])
         assert not any(f.startswith(FILES[inner]) for f in split["train"] + split["val"])
-        assert not any(f.startswith(FILES[outer]) for f in given)
         links = (tmp_path / inner).glob("*/*")
         assert all(f.resolve().parent.parent == src.resolve() for f in links)
 
