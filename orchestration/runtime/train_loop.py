@@ -6,14 +6,16 @@ once per model. One loop, two losses: `gt` (the Wayformer ground-truth loss: tea
 baseline; a teacher with E heads trains each head on its own bootstrap resample of the batch)
 and `distill` (the student: L_DistillNLL + w_gt L_gt); both read their shards straight from
 storage, reshuffled each epoch (with `train.mirror`, a share of the examples mirrored
-left-right). AdamW with a linear warm-up and then a linear decay to 0 (the paper decays
-linearly; the warm-up keeps the first steps of a short CPU run from wrecking the
-initialisation). Each epoch ends with a checkpoint and a report naming the model of the queue it
-belongs to; a restarted worker group resumes the queue at its last checkpoint.
+left-right; with `train.rotate`, a share turned by a random angle about the target). AdamW with
+a linear warm-up and then a linear decay to 0 (the paper decays linearly; the warm-up keeps the
+first steps of a short CPU run from wrecking the initialisation). Each epoch ends with a
+checkpoint and a report naming the model of the queue it belongs to; a restarted worker group
+resumes the queue at its last checkpoint.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import tempfile
@@ -38,7 +40,7 @@ from models.wayformer import INPUT_KEYS, Wayformer
 from orchestration.runtime import checkpoints
 from orchestration.tracking.progress import Progress
 from orchestration.tracking.runlog import RunLog
-from scenes.augment import mirror
+from scenes.augment import mirror, rotate
 from scenes.schema import SceneSizes
 from scenes.shards import TEACHER_KEYS, Beside, iter_batches
 from scenes.stats import DataStats
@@ -66,6 +68,8 @@ class TrainJob:
         bootstrap: A multi-head model's heads each see their own resample of every batch
             (else every head sees every example once).
         mirror: Share of training examples mirrored left-right (`scenes.augment.mirror`).
+        rotate: Share of training examples turned by a uniform random angle about the target
+            (`scenes.augment.rotate`).
         val_paths: Example shards scored after each epoch.
         val_examples: How many val examples to score.
         eval_modes: Modes the val minADE/minFDE read (aggregated down to).
@@ -97,6 +101,7 @@ class TrainJob:
     repeat: dict[str, np.ndarray] = field(default_factory=dict)
     bootstrap: bool = True
     mirror: float = 0.0
+    rotate: float = 0.0
     loss: DistillLoss | None = None
     run: RunLog | None = None
     progress: Progress = field(default_factory=Progress)
@@ -135,6 +140,34 @@ def mirrored(
     if not share:
         return batch
     return mirror(batch, torch.rand(len(batch["fut_xy"]), generator=flips) < share)
+
+
+def rotate_stream(seed: int, epoch: int, rank: int) -> torch.Generator:
+    """The draws of which examples to turn and by how much: one stream per seed, epoch and
+    rank (a resumed epoch turns what it turned the first time), apart from the bootstrap's and
+    the mirror's. torch seeds its CPU generator with the seed's low 32 bits only, so an offset
+    above them would give the bootstrap's stream again; a hash of the three keeps it apart."""
+    digest = hashlib.sha256(f"rotate {seed} {epoch} {rank}".encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:4], "little"))
+
+
+def rotated(
+    batch: dict[str, torch.Tensor], share: float, turns: torch.Generator
+) -> dict[str, torch.Tensor]:
+    """The batch with each example turned about the target by an angle uniform in [0, 2 pi)
+    with probability `share` (no draw at 0, so runs without rotation are as they were).
+
+    Args:
+        batch: Collated columns, each `[B, ...]`.
+        share: Probability that an example is turned.
+        turns: Its stream (`rotate_stream`): B picks, then B angles, per batch.
+    """
+    if not share:
+        return batch
+    n = len(batch["fut_xy"])
+    pick = torch.rand(n, generator=turns) < share
+    angle = torch.rand(n, generator=turns, dtype=torch.float64) * (2 * math.pi)
+    return rotate(batch, torch.where(pick, angle, torch.zeros_like(angle)))
 
 
 def _loss(
@@ -291,8 +324,10 @@ def _train(job: TrainJob, index: int, resume: _Resume | None) -> None:
         # draws what it drew the first time)
         resample = torch.Generator().manual_seed((job.seed * 1000 + epoch) * 1000 + rank)
         flips = mirror_stream(job.seed, epoch, rank)
+        turns = rotate_stream(job.seed, epoch, rank)
         for batch in _train_batches(job, epoch, targets):
-            batch = {k: v.to(device) for k, v in mirrored(batch, job.mirror, flips).items()}
+            batch = rotated(mirrored(batch, job.mirror, flips), job.rotate, turns)
+            batch = {k: v.to(device) for k, v in batch.items()}
             loss = _loss(model, batch, job, resample)
             total += step(model, loss, opt, schedule, job.grad_clip)
             steps += 1

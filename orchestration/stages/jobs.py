@@ -42,6 +42,8 @@ def train_key(
         del train["bootstrap"]
     if not train["mirror"]:  # likewise mirroring, only when on
         del train["mirror"]
+    if not train["rotate"]:  # and rotation
+        del train["rotate"]
     # only when on, so the keys of runs without oversampling stay what they were
     oversample = {"oversample": cfg.data.oversample} if cfg.data.oversample else {}
     # likewise the heads: a single-head model keeps the key it had before models had heads
@@ -92,6 +94,7 @@ def gt_job(
         grad_clip=t.grad_clip,
         bootstrap=t.bootstrap,
         mirror=t.mirror,
+        rotate=t.rotate,
         torch_threads=t.torch_threads,
         train_rows=manifest["splits"]["train"]["examples"],
         val_paths=[s["path"] for s in manifest["splits"]["val"]["shards"]],
