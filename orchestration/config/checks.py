@@ -84,6 +84,7 @@ def _check_pipeline(cfg: Config) -> None:
     check(t.lr > 0, "train.lr", f"must be > 0, got {t.lr}")
     check(t.teacher_lr >= 0, "train.teacher_lr", f"must be >= 0, got {t.teacher_lr}")
     check(0 <= t.mirror <= 1, "train.mirror", f"must be in [0, 1], got {t.mirror}")
+    check(0 <= t.rotate <= 1, "train.rotate", f"must be in [0, 1], got {t.rotate}")
     check(t.warmup_steps >= 0, "train.warmup_steps", f"must be >= 0, got {t.warmup_steps}")
     check(t.weight_decay >= 0, "train.weight_decay", f"must be >= 0, got {t.weight_decay}")
     check(t.grad_clip > 0, "train.grad_clip", f"must be > 0, got {t.grad_clip}")
@@ -165,6 +166,12 @@ def _check_pipeline(cfg: Config) -> None:
         f"must be in [1, {smallest}] (the fewest modes a scored model has), got {ev.num_modes}",
     )
     check(ev.best_of >= 0, "eval.best_of", f"must be >= 0, got {ev.best_of}")
+    check(ev.val_seed >= -1, "eval.val_seed", f"must be >= 0 (or -1: off), got {ev.val_seed}")
+    check(
+        ev.val_seed == -1 or cfg.data.name == "synthetic",
+        "eval.val_seed",
+        f"draws the synthetic world again; data={cfg.data.name} has its own splits",
+    )
     check(ev.figures >= 0, "eval.figures", f"must be >= 0, got {ev.figures}")
     check(
         ev.split.replace("_", "").isalnum(), "eval.split", f"must be a split name, got {ev.split!r}"

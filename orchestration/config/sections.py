@@ -112,6 +112,11 @@ class TrainConfig:
     # every batch; false: every head on every example (heads then differ by initialisation)
     mirror: float = 0.0  # share of training examples mirrored left-right (y -> -y in the
     # agent frame), drawn anew every epoch: for pedestrians; driving has a handedness
+    rotate: float = 0.0  # share of training examples turned about the target by an angle
+    # uniform in [0, 2 pi), drawn anew every epoch: the target then heads every way, not only
+    # along +x, so the residual on the velocity fan is learned for every direction (a
+    # pedestrian's walk prefers none); off +x a mode's per-axis stds no longer lie along and
+    # across the motion. Driving keeps 0: lanes fix where a car goes relative to its heading
     val_examples: int = 512  # val examples scored after each epoch (rank 0)
     num_workers: int = 1  # Ray Train workers per model (data parallel)
     cpus_per_worker: float = 1.0
@@ -205,6 +210,9 @@ class EvalConfig:
     # (the paper's)
     best_of: int = 0  # also minADE/minFDE over this many modes (ETH/UCY: 20); 0: off
     split: str = "val"  # the split scored (tune on val; read test once)
+    val_seed: int = -1  # synthetic: score the split of the same world drawn with this seed
+    # (a second draw of the val rows, read by the same models; prepared beside the run's data);
+    # -1: the run's own data
     figures: int = 4  # val examples drawn (single teacher vs ensemble vs student)
     actors: int = 1
     cpus_per_actor: float = 1.0
