@@ -45,7 +45,7 @@ from orchestration.runtime.outputs import check_output, data_dir, data_name
 from orchestration.stages.ensemble import build_all
 from orchestration.stages.evaluate import check_split, evaluate_cached
 from orchestration.stages.physics import fit_physics
-from orchestration.stages.prepare import prepare, summary
+from orchestration.stages.prepare import prepare, scored, summary
 from orchestration.stages.students import train_students
 from orchestration.stages.study import main_student, students
 from orchestration.stages.teachers import split_baselines, train_teachers
@@ -71,7 +71,10 @@ def _run(cfg: Config, display: Display) -> dict[str, Any]:
         out = data_dir(cfg)
         manifest = prepare(cfg, out)
         display.note(summary(manifest, out))
-    check_split(manifest, cfg.eval.split)
+        read, scored_manifest = scored(cfg, manifest)
+        if read is not cfg:
+            display.note(summary(scored_manifest, data_dir(read)))
+    check_split(scored_manifest, cfg.eval.split)
     cluster.start(cfg.ray)
     pipeline = pipeline_key(cfg)
     tags = {"K": str(cfg.K), "pipeline": pipeline}
@@ -79,8 +82,10 @@ def _run(cfg: Config, display: Display) -> dict[str, Any]:
         uri, cfg.mlflow.experiment, pipeline_name(cfg), to_dict(cfg), tags, key=pipeline
     )
     if not tracker.resumed:
-        splits = [("train", "training"), (cfg.eval.split, "evaluation")]
-        inputs = [DataInput.split(data_name(cfg), n, manifest, c) for n, c in splits]
+        inputs = [
+            DataInput.split(data_name(cfg), "train", manifest, "training"),
+            DataInput.split(data_name(read), cfg.eval.split, scored_manifest, "evaluation"),
+        ]
         tracker.log_inputs(tracker.parent, inputs)
     try:
         physics = fit_physics(cfg, manifest, tracker)
@@ -96,19 +101,19 @@ def _run(cfg: Config, display: Display) -> dict[str, Any]:
         baselines = [*first, *rest]
         with display.stage("5/5 evaluate"):
             models = [*physics, *baselines, *pupils]
-            results = evaluate_cached(cfg, manifest, teachers, models)
+            results = evaluate_cached(cfg, scored_manifest, teachers, models)
             trained = {t.name: t for t in (*teachers, *models)}
             with tempfile.TemporaryDirectory() as tmp:
                 folder = Path(tmp)
                 if cfg.eval.figures:
                     qualitative.draw(  # the examples of the split the table is of
                         cfg,
-                        manifest["splits"][cfg.eval.split],
+                        scored_manifest["splits"][cfg.eval.split],
                         [t.checkpoint for t in teachers],
                         trained[main_student(cfg)].checkpoint,
                         folder / "scenes.png",
                     )
-                ensembles = log_runs(cfg, tracker, manifest, results, trained)
+                ensembles = log_runs(cfg, tracker, read, scored_manifest, results, trained)
                 table = write_results(cfg, tracker, results, folder)
             reference(tracker, teachers, models, targets, ensembles)
     except BaseException:

@@ -166,12 +166,14 @@ def test_every_model_preset_is_valid(name):
         ("train.student_epochs=-1", "train.student_epochs"),
         ("train.teacher_lr=-1", "train.teacher_lr"),
         ("eval.best_of=-1", "eval.best_of"),
+        ("eval.val_seed=-2", "eval.val_seed"),
+        ("data=av2 data.root=/raw eval.val_seed=3", "eval.val_seed"),  # real data: own splits
         ("eval.split=a/b", "eval.split"),
     ],
 )
 def test_bad_config_names_the_key(override, key):
     with pytest.raises(ConfigError) as err:
-        load([override])
+        load(override.split())
     msg = str(err.value)
     assert "\n" not in msg
     assert key in msg

@@ -258,6 +258,19 @@ def test_rerun_adds_no_runs_and_k_plus_one_adds_one_teacher_run(tiny_study, mlfl
     assert again["run_id"] == done["run_id"] and count() == runs  # the same parent, no new run
     assert [t.run_id for t in again["teachers"]] == [t.run_id for t in done["teachers"]]
 
+    # a second draw of the val rows: the same world drawn with another seed, read by the same
+    # models (nothing trained, no training run added), scored under its own metric names
+    second = run(load([*tiny_study.overrides, "eval.val_seed=1"]))
+    assert all(t.reused for t in (*second["teachers"], *second["baselines"], *second["students"]))
+    assert count("teacher") == teachers
+    a, b = done["results"]["teacher#0"], second["results"]["teacher#0"]
+    assert a["minADE"] != b["minADE"] and a["rel-FLOPs"] == b["rel-FLOPs"]
+    logged = client.get_run(done["teachers"][0].run_id).data.metrics
+    assert logged["val/minADE"] == pytest.approx(a["minADE"])
+    assert logged["val-seed1/minADE"] == pytest.approx(b["minADE"])
+    out = Path(load(tiny_study.base).output)
+    assert (out / "results-val-seed1" / "results.md").exists() and (out / "results").is_dir()
+
     # the study's tau-4 student is the main student of a run at tau 4: reused, under the name
     # this run gives it (its figure and MLflow runs look it up by that name)
     at4 = run(load([*tiny_study.base, "ensemble.tau=4"]))

@@ -33,6 +33,7 @@ def pipeline_name(cfg: Config) -> str:
 def log_runs(
     cfg: Config,
     tracker: Tracker,
+    read: Config,
     manifest: dict[str, Any],
     results: Results,
     trained: dict[str, Trained],
@@ -40,11 +41,15 @@ def log_runs(
     """Logs the evaluation into every model's run (what it has not yet) and into one run per
     ensemble group, found again by what it computed (its teachers, readings, evaluation
     settings and data), so a later pipeline reading the same ensembles references their runs.
+    `read` names the scored data (`stages.prepare.scored`), `manifest` is its manifest.
 
     Returns:
         Ensemble group -> its run id.
     """
     split = cfg.eval.split
+    data = DataInput.split(data_name(read), split, manifest, "evaluation")
+    if read is not cfg:  # a second draw: `val-seed7/minADE` beside the model's `val/minADE`
+        split = f"{split}-seed{read.data.seed}"
     for name, metrics in results.items():
         if name in trained:
             flops = {"rel-FLOPs": metrics["rel-FLOPs"]} if "rel-FLOPs" in metrics else {}
@@ -53,7 +58,6 @@ def log_runs(
     for r in readings(cfg):
         plan.setdefault(group_of(r.name), []).append(r)
     teachers = [trained[f"teacher#{i}"] for i in range(cfg.K)]
-    data = DataInput.split(data_name(cfg), split, manifest, "evaluation")
     how = {
         "eval": {k: v for k, v in asdict(cfg.eval).items() if k != "figures"},
         "data": manifest["fingerprint"],
@@ -86,7 +90,7 @@ def log_runs(
 def write_results(cfg: Config, tracker: Tracker, results: Results, folder: Path) -> str:
     """Tables, csv, plots and the config (besides the figures already in `folder`) into the
     parent run's artifacts and `<output>/results`; returns the tables."""
-    table = report.tables(results)
+    table = report.tables(results, readings(cfg))
     (folder / "results.md").write_text(table + "\n")
     report.write_csv(results, folder / "results.csv")
     report.plot(results, folder / "scaling.png", num_teachers=cfg.K)

@@ -10,13 +10,14 @@ config (and, for real data, the same input files) is a no-op.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 from tqdm import tqdm
 
 from orchestration.config import Config, data_fingerprint, prepared_settings
 from orchestration.runtime import cluster
+from orchestration.runtime.outputs import data_dir
 from orchestration.stages import prepare_real
 from scenes import stats, synthetic
 from scenes.shards import ShardWriter, filesystem, iter_batches, read_json, write_json
@@ -106,6 +107,20 @@ def prepare(cfg: Config, out: str) -> dict[str, Any]:
     }
     write_json(manifest, f"{out}/manifest.json")
     return {**manifest, "reused": False}
+
+
+def scored(cfg: Config, manifest: dict[str, Any]) -> tuple[Config, dict[str, Any]]:
+    """The data whose `eval.split` stage 5 scores: the run's own, or with `eval.val_seed` the
+    same synthetic world drawn with that seed (a second draw of the val rows for the same
+    models), prepared beside the run's data.
+
+    Returns:
+        The config naming that data (only `data.seed` differs) and its manifest.
+    """
+    if cfg.eval.val_seed < 0:
+        return cfg, manifest
+    other = replace(cfg, data=replace(cfg.data, seed=cfg.eval.val_seed))
+    return other, prepare(other, data_dir(other))
 
 
 def _stats(splits: dict[str, Any], dt: float) -> dict[str, Any] | None:
