@@ -9,7 +9,7 @@ import pytest
 
 from orchestration.config import load
 from orchestration.reporting.qualitative import pick
-from orchestration.reporting.report import log_axis, summarise, tables
+from orchestration.reporting.report import doubling_gains, log_axis, summarise, tables
 from orchestration.stages.study import group_of, readings, students, subsets
 
 
@@ -104,6 +104,30 @@ def test_summary_is_mean_and_sd_over_replicas():
     assert "| teacher | 2 | 2.000 ± 1.000 |" in md
     assert "**Temperature" in md and "**Mapping" not in md
     assert group_of("student-MT=16-NS=6-1:1#3") == "student-MT=16-NS=6-1:1"
+
+
+def test_doubling_gains_pair_each_ensemble_with_the_halves_of_its_teachers():
+    # K=4 over 3 subsets per size: sizes 1 (teachers 0, 1, 2), 2 ((0,1), (2,3), one random), 4.
+    # Teacher i scores minADE i and soft-mAP -i; an ensemble scores the mean of its members
+    # minus a bonus, so each gain is known by construction.
+    cfg = load(["K=4", "scaling.subsets=3"])
+    plan = readings(cfg)
+    bonus = {1: 0.0, 2: 0.1, 4: 0.25}
+    results = {}
+    for r in plan:
+        mean = sum(r.members) / len(r.members)
+        results[r.name] = {"minADE": mean - bonus[len(r.members)], "soft-mAP/avg": -mean}
+    gains = doubling_gains(results, plan)
+    assert list(gains) == ["K=1 → 2", "K=2 → 4"]
+    # 1 -> 2: only (0, 1) has both singles scored (teacher 3 is no K=1 subset); 2 -> 4: the two
+    # disjoint pairs split all four teachers, whatever the random third pair is
+    assert gains["K=1 → 2"]["minADE"] == pytest.approx((0.1, 0.0, 1))
+    assert gains["K=2 → 4"]["minADE"] == pytest.approx((0.15, 0.0, 1))
+    # higher-is-better metrics are signed so that a gain is positive: equal means gain nothing
+    assert gains["K=2 → 4"]["soft-mAP/avg"] == pytest.approx((0.0, 0.0, 1))
+    md = tables(results, plan)
+    assert "| step | n | minADE |" in md and "| K=2 → 4 | 1 | 0.150 |" in md
+    assert "Gain of each larger" not in tables(results)  # no plan, no pairs
 
 
 @pytest.mark.parametrize("lo,hi", [(0.37, 1.0), (0.115, 8.0), (0.05, 30.0)])

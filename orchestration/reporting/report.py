@@ -12,7 +12,9 @@ learned number is read against.
 from __future__ import annotations
 
 import csv
+import itertools
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -23,7 +25,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
-from orchestration.stages.study import CLASSES, PER_CLASS, PHYSICS, Results, group_of
+from orchestration.stages.study import CLASSES, PER_CLASS, PHYSICS, Reading, Results, group_of
 
 # (column title, result key, lower is better)
 COLUMNS = (
@@ -139,13 +141,16 @@ def _cell(value: tuple[float, float, int] | None) -> str:
 
 
 def markdown(
-    summary: Summary, title: str = "", columns: tuple[tuple[str, str, bool], ...] = ()
+    summary: Summary,
+    title: str = "",
+    columns: tuple[tuple[str, str, bool], ...] = (),
+    first: str = "model",
 ) -> str:
     """One table: a row per group, `mean ± sd` over its replicas (seeds or teacher subsets);
     `columns` (title, key, lower is better) where given, else the paper's that have values."""
     keys = {k for r in summary.values() for k in r}
     cols = [c for c in columns if c[1] in keys] if columns else _present(summary)
-    head = ["model", "n", *(c[0] for c in cols)]
+    head = [first, "n", *(c[0] for c in cols)]
     lines = [f"**{title}**", ""] if title else []
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for group, metrics in summary.items():
@@ -156,8 +161,56 @@ def markdown(
     return "\n".join(lines)
 
 
-def tables(results: Results) -> str:
-    """Every section of the study that has results, as markdown tables."""
+def _halves(whole: Reading, smaller: list[Reading]) -> list[Reading]:
+    """Readings of `smaller` (one size, in plan order: disjoint first) that partition `whole`'s
+    teachers; [] when the evaluated subsets do not cover it."""
+    picked: list[Reading] = []
+    used: set[int] = set()
+    for r in smaller:
+        if set(r.members) <= set(whole.members) and not used & set(r.members):
+            picked.append(r)
+            used |= set(r.members)
+    return picked if used == set(whole.members) else []
+
+
+def doubling_gains(results: Results, plan: Sequence[Reading]) -> Summary:
+    """What each step up in ensemble size gains on the same teachers: every ensemble of the
+    larger size against the mean of the smaller ensembles that partition its teachers (K=8
+    against its two K=4 halves), signed so that positive is better; mean, sd and count over
+    those pairs.
+
+    Returns:
+        `K=k → j` -> metric -> (mean gain, sd, pairs), for consecutive sizes k < j of the
+        `ensemble-K=` readings (homogeneous teachers) with at least one pair.
+    """
+    by_size: dict[int, list[Reading]] = {}
+    for r in plan:
+        if r.name.startswith("ensemble-K=") and "-" not in group_of(r.name)[len("ensemble-") :]:
+            by_size.setdefault(len(r.members), []).append(r)
+    sizes = sorted(by_size)
+    out: Summary = {}
+    for k, j in itertools.pairwise(sizes):
+        gains: dict[str, list[float]] = {}
+        for whole in by_size[j]:
+            parts = _halves(whole, by_size[k])
+            if not parts or whole.name not in results:
+                continue
+            for _, key, lower in COLUMNS:
+                values = [results.get(p.name, {}).get(key, math.nan) for p in parts]
+                gain = float(np.mean(values)) - results[whole.name].get(key, math.nan)
+                if key != "rel-FLOPs" and math.isfinite(gain):
+                    gains.setdefault(key, []).append(gain if lower else -gain)
+        if gains:
+            out[f"K={k} → {j}"] = {
+                key: (float(np.mean(v)), float(np.std(v)), len(v)) for key, v in gains.items()
+            }
+    return out
+
+
+def tables(results: Results, plan: Sequence[Reading] = ()) -> str:
+    """Every section of the study that has results, as markdown tables; after the first, the
+    gain of each step up in ensemble size on the same teachers (`doubling_gains` over `plan`,
+    the run's readings)."""
     summary = summarise(results)
     parts = []
     for title, belongs in SECTIONS:
@@ -165,6 +218,14 @@ def tables(results: Results) -> str:
         if part:
             floor = {g: m for g, m in summary.items() if is_physics(g)}
             parts.append(markdown({**floor, **part}, title))
+        gains = doubling_gains(results, plan) if title == "Scaling" else {}
+        if gains:
+            title = (
+                "Gain of each larger ensemble over the smaller ones that split its teachers "
+                "(positive: better; n: pairs)"
+            )
+            cols = tuple(c for c in COLUMNS if c[1] != "rel-FLOPs")
+            parts.append(markdown(gains, title, cols, first="step"))
     scaling = {g: m for g, m in summary.items() if SECTIONS[0][1](g) or is_physics(g)}
     if any(c[1] in m for m in scaling.values() for c in CLASS_COLUMNS):
         title = "Per class: minADE and MR-2m on left turns, right turns and U-turns"
