@@ -135,10 +135,13 @@ def _two_nodes(settings: dict[str, str]) -> Iterator[TwoNodes]:
             shutil.rmtree(temp, ignore_errors=True)
 
 
-def _submit(env: dict[str, str], *overrides: str) -> tuple[subprocess.CompletedProcess, float]:
-    """`ray job submit --working-dir . -- python -m orchestration.run ...`; and its wall time."""
+def _submit(
+    env: dict[str, str], *overrides: str, flags: tuple[str, ...] = ()
+) -> tuple[subprocess.CompletedProcess, float]:
+    """`ray job submit --working-dir . [flags] -- python -m orchestration.run ...`; and its wall
+    time."""
     submit = [
-        *(str(BIN / "ray"), "job", "submit", "--working-dir", ".", "--"),
+        *(str(BIN / "ray"), "job", "submit", "--working-dir", ".", *flags, "--"),
         *("python", "-m", "orchestration.run", "preset=tiny", "K=2", *overrides),
     ]
     deadline = time.monotonic() + 120
@@ -194,7 +197,14 @@ def submitted(two_nodes, s3_bucket, mlflow_s3_server) -> Submitted:
     )
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-4000:]
-    new = {p for p in _untracked() - before if "__pycache__" not in p}
+    # a local run's folder under runs/ that was there before is that run's (one may be running
+    # beside the tests, writing checkpoints); a new folder there, or a file elsewhere, is ours
+    busy = {p.split("/")[1] for p in before if p.startswith("runs/") and p.count("/") > 1}
+    new = {
+        p
+        for p in _untracked() - before
+        if "__pycache__" not in p and not (p.startswith("runs/") and p.split("/")[1] in busy)
+    }
     assert not new, f"the job wrote into the checkout: {sorted(new)}"
     (summary,) = [line for line in log.splitlines() if line.startswith("Results on")]
     print(f"\ntwo-node S3 rehearsal: {seconds:.0f} s submitted; {summary}")
@@ -263,6 +273,188 @@ def test_a_rerun_recomputes_nothing(submitted, s3_bucket, two_nodes):
     after = {r.info.run_id for r in client.search_runs([exp.experiment_id], max_results=1000)}
     assert after == runs
     assert set(s3_bucket.keys(submitted.prefix)) == objects
+
+
+def _s3(bucket):
+    """A boto3 client of the bucket's endpoint."""
+    return boto3.client(
+        "s3",
+        endpoint_url=bucket.endpoint,
+        aws_access_key_id=bucket.settings["AWS_ACCESS_KEY_ID"],
+        aws_secret_access_key=bucket.settings["AWS_SECRET_ACCESS_KEY"],
+        region_name=bucket.settings["AWS_DEFAULT_REGION"],
+    )
+
+
+def _records(bucket, prefix: str) -> dict[str, tuple[str, object]]:
+    """The records of finished training runs under `prefix` (`models/<key>.json`), each with its
+    ETag and time of writing: a record written again changes the second (the first too, unless
+    the training repeated itself bit for bit)."""
+    pages = (
+        _s3(bucket)
+        .get_paginator("list_objects_v2")
+        .paginate(Bucket=bucket.name, Prefix=f"{prefix}models/", Delimiter="/")
+    )
+    objects = (o for page in pages for o in page.get("Contents", []))
+    return {o["Key"]: (o["ETag"], o["LastModified"]) for o in objects if o["Key"].endswith(".json")}
+
+
+def _record_name(bucket, key: str) -> str:
+    """The model name a record was written under."""
+    return json.loads(_s3(bucket).get_object(Bucket=bucket.name, Key=key)["Body"].read())["name"]
+
+
+STOP_LINE = re.compile(
+    r"stopped by SIGTERM in [2-5]/5 \w+ \(done: [^)]*\); the same command resumes the run"
+)
+TRAINED, REUSED = (re.compile(rf"^\s+(\S+)\s+{state}$", re.M) for state in ("started", "reused"))
+
+
+class _Followed:
+    """A job submitted with `--no-wait`, its log followed into a file (`ray job logs --follow`
+    returns once the job has ended); one still running when the `with` block ends is stopped."""
+
+    def __init__(self, env: dict[str, str], job_id: str, job: tuple[str, ...], log: Path) -> None:
+        self.env, self.id, self.log = env, job_id, log
+        proc, _ = _submit(env, *job, flags=("--no-wait", "--submission-id", job_id))
+        assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+        with log.open("w") as out:
+            self.follow = subprocess.Popen(
+                [str(BIN / "ray"), "job", "logs", "--follow", job_id],
+                env=env,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
+
+    def __enter__(self) -> "_Followed":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.follow.poll() is None:  # a check failed: the job must not outlive the test
+            self.stop()
+        self.ended()
+
+    def text(self) -> str:
+        return self.log.read_text()
+
+    def wait_for(self, ready, seconds: float = 600) -> None:
+        """Returns once `ready()`; fails with the log if the job ends first."""
+        deadline = time.monotonic() + seconds
+        while not ready():
+            assert self.follow.poll() is None, self.text()[-4000:]
+            assert time.monotonic() < deadline, self.text()[-4000:]
+            time.sleep(0.5)
+
+    def stop(self) -> str:
+        """`ray job stop <id>` (which waits for the job's end); what it printed."""
+        cmd = [str(BIN / "ray"), "job", "stop", self.id]
+        proc = subprocess.run(cmd, env=self.env, capture_output=True, text=True, timeout=60)
+        return proc.stdout + proc.stderr
+
+    def ended(self, seconds: float = 60) -> float:
+        """Waits for the job's end; returns how long that took."""
+        t0 = time.perf_counter()
+        try:
+            self.follow.wait(timeout=seconds)
+        finally:
+            if self.follow.poll() is None:
+                self.follow.kill()
+                self.follow.wait(timeout=30)
+        return time.perf_counter() - t0
+
+
+def _driver(output: str) -> int:
+    """The pid of the driver (`python -m orchestration.run ... output=<output>`) running here."""
+    for proc in Path("/proc").iterdir():
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if argv[1:3] == [b"-m", b"orchestration.run"] and f"output={output}".encode() in argv:
+            return int(proc.name)
+    raise AssertionError(f"no driver of {output} runs")
+
+
+def test_a_job_whose_driver_dies_resumes_when_submitted_again(
+    submitted, s3_bucket, two_nodes, tmp_path
+):
+    """`K=3` on the first submission's output: two teachers and the baseline reused, teacher#2
+    to train. Its driver is killed (SIGKILL) as soon as teacher#2's record is in the bucket; the
+    same submission again is stopped with `ray job stop` once past its teachers: STOPPED within
+    seconds, one line saying where, no MLflow run RUNNING (teacher#2's, which the killed driver
+    left RUNNING, among them). Submitted a third time, the job trains only the models that had
+    no record (no teacher), writes no record again, logs into the runs opened before (one run
+    per key) and finishes with every run FINISHED and its results in the bucket."""
+    env, prefix = two_nodes.env, submitted.prefix
+    job = (
+        *("K=3", f"output={submitted.output}", f"mlflow.tracking_uri={submitted.uri}"),
+        *(f"mlflow.experiment={EXPERIMENT}", "ensemble.actors=1", "eval.figures=0"),
+    )
+    client = MlflowClient(tracking_uri=submitted.uri)
+    exp = client.get_experiment_by_name(EXPERIMENT)
+
+    def unfinished() -> dict[str, str]:
+        runs = client.search_runs([exp.experiment_id], max_results=1000)
+        return {r.info.run_name: r.info.status for r in runs if r.info.status != "FINISHED"}
+
+    before, new = _records(s3_bucket, prefix), set()
+
+    def recorded() -> bool:
+        new.update(_records(s3_bucket, prefix).keys() - before.keys())
+        return bool(new)
+
+    t0 = time.perf_counter()
+    with _Followed(env, f"killed-{os.getpid()}", job, tmp_path / "killed.log") as killed:
+        killed.wait_for(recorded)
+        os.kill(_driver(submitted.output), signal.SIGKILL)
+        took = killed.ended()
+    assert [_record_name(s3_bucket, k) for k in new] == ["teacher#2"]
+    assert f"Job '{killed.id}' failed" in killed.text(), killed.text()[-4000:]
+    (told,) = re.findall(r"Status message: ([^,\n]*)", killed.text())
+    print(f"\ndriver killed {time.perf_counter() - t0:.0f} s in; {took:.1f} s later: {told}")
+    print(f"runs not FINISHED after the kill: {unfinished()}")
+
+    with _Followed(env, f"stopped-{os.getpid()}", job, tmp_path / "stopped.log") as stopped:
+        stopped.wait_for(lambda: "[3/5 ensemble] ..." in stopped.text())
+        sent = time.perf_counter()
+        told = stopped.stop()
+        stopped.ended()
+        took = time.perf_counter() - sent
+    assert f"Job '{stopped.id}' was stopped" in told, told + stopped.text()[-4000:]
+    (last,) = [line for line in stopped.text().splitlines() if line.startswith("stopped ")]
+    print(f"`ray job stop`: stopped in {took:.1f} s: {last}")
+    assert STOP_LINE.fullmatch(last), last
+    assert "teacher#2" in REUSED.findall(stopped.text())
+    left = unfinished()
+    print(f"runs not FINISHED after the stop: {left}")
+    assert set(left.values()) <= {"KILLED"}, left  # none RUNNING or SCHEDULED
+    records = _records(s3_bucket, prefix)
+    at_stop = {r.info.run_id for r in client.search_runs([exp.experiment_id], max_results=1000)}
+
+    proc, seconds = _submit(env, *job)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-4000:]
+    trained, reused = TRAINED.findall(out), REUSED.findall(out)
+    print(f"resubmitted: {seconds:.0f} s; trained {trained}, reused {sorted(set(reused))}")
+    after = _records(s3_bucket, prefix)
+    assert {k: after[k] for k in records} == records  # no record written again
+    assert sorted(trained) == sorted(_record_name(s3_bucket, k) for k in after.keys() - records)
+    assert "teacher#2" in reused and not [n for n in trained if n.startswith("teacher")]
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    assert at_stop <= {r.info.run_id for r in runs}
+    keys = Counter(r.data.tags["key"] for r in runs)
+    assert max(keys.values()) == 1, [k for k, n in keys.items() if n > 1]
+    models = Counter(r.info.run_name for r in runs if "train_key" in r.data.tags)
+    assert max(models.values()) == 1, models
+    assert not unfinished(), unfinished()
+    (teacher,) = [r for r in runs if r.info.run_name == "teacher#2"]
+    steps = [m.step for m in client.get_metric_history(teacher.info.run_id, "train_loss")]
+    assert steps == [0], steps  # its one epoch, logged once
+    (parent,) = [
+        r for r in runs if r.data.tags.get("stage") == "pipeline" and r.data.tags["K"] == "3"
+    ]
+    results = [k for k in s3_bucket.keys("mlflow/") if parent.info.run_id in k]
+    assert any(k.endswith("results.csv") for k in results), results
 
 
 def _run_job(env: dict[str, str], *overrides: str) -> tuple[subprocess.CompletedProcess, float]:

@@ -218,6 +218,10 @@ def _open(launch: Launch, output: str, tracker: Tracker) -> Trained | _Pending:
             ref.log_params({"checkpoint": record["checkpoint"]})
             tracker.finish(ref)
         _log_model(tracker, ref, launch, record["checkpoint"])
+        if not created and tracker.client.get_run(ref.run_id).info.status != "FINISHED":
+            # a job stopped or killed between the record's write and the run's end
+            # (`_fit_queue`) left the run RUNNING or KILLED, and nothing would end it again
+            tracker.finish(ref)
         # under this launch's name: the same model may have been trained under another (a tau
         # ablation's student is the main student of a run at that tau)
         return Trained(**{**record, "name": launch.name, "run_id": ref.run_id, "reused": True})
