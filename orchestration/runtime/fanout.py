@@ -13,6 +13,11 @@ import ray.data
 
 from orchestration.runtime import cluster
 
+# Ray Data lists a split's files in one task when they are passed as a list of paths, and says so
+# on the driver's stderr in every pass ("The maximum number of concurrent tasks for 'ListFiles'
+# is set to 4, but the operator only received 1 input(s)"): listing a few shards is no work.
+warnings.filterwarnings("ignore", "The maximum number of concurrent tasks for 'ListFiles'")
+
 # Ray Data's V2 Parquet reader reads footers on this many actors, 8 unless set; it hands each
 # actor 10 files at a time (RAY_DATA_PARQUET_FOOTER_BATCH_SIZE).
 FOOTER_ACTORS = "RAY_DATA_PARQUET_FOOTER_NUM_ACTORS"
