@@ -27,13 +27,23 @@ def test_subsets_are_distinct_disjoint_first(n, size, count):
     assert subsets(n, size, count, seed=0) == out  # deterministic
 
 
-def test_default_plan_is_one_student_and_the_powers_of_two():
+def test_default_plan_is_three_seeds_of_one_student_and_the_powers_of_two():
     cfg = load([])
-    (plan,) = students(cfg)
-    assert (plan.name, plan.size, plan.sweep) == (f"student-K={cfg.K}#0", cfg.K, "")
-    assert [r.name for r in readings(cfg)] == ["ensemble-K=1#0", "ensemble-K=2#0"]
-    five = [r.name for r in readings(load(["K=5"]))]
-    assert five == [f"ensemble-K={k}#0" for k in (1, 2, 4, 5)]  # powers of two, then K
+    plans = students(cfg)
+    assert [(p.name, p.size, p.seed, p.sweep) for p in plans] == [
+        (f"student-K={cfg.K}#{r}", cfg.K, r, "") for r in range(3)
+    ]
+    # every subset of one teacher, the one of two
+    assert [r.name for r in readings(cfg)] == ["ensemble-K=1#0", "ensemble-K=1#1", "ensemble-K=2#0"]
+    eight = [(r.name, r.members) for r in readings(load(["K=8"])) if "K=4" in r.name]
+    assert len(eight) == 8 and eight[:2] == [
+        ("ensemble-K=4#0", (0, 1, 2, 3)),  # the disjoint halves first: K=8's paired gain
+        ("ensemble-K=4#1", (4, 5, 6, 7)),
+    ]
+    five = {r.name.split("#")[0] for r in readings(load(["K=5"]))}
+    assert five == {f"ensemble-K={k}" for k in (1, 2, 4, 5)}  # powers of two, then K
+    tiny = load(["preset=tiny"])  # smoke runs stay one model of each
+    assert len(students(tiny)) == 1 and len(readings(tiny)) == 2
 
 
 def test_study_plan_covers_every_sweep():

@@ -43,6 +43,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "train": {"epochs": 1, "student_epochs": 0, "batch_size": 32, "val_examples": 64},
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
+        "scaling": {"subsets": 1, "seeds": 1},
     },
     # The scaling study on the synthetic world (docs/results/synthetic-study.md): K=8 CPU
     # teachers of 6 modes and 4,760 steps at lr 2e-3 on 3,000 scenes (learning curves: 6,400

@@ -228,8 +228,11 @@ class ScalingConfig:
     """
 
     sizes: list[int] = field(default_factory=list)  # ensemble sizes; empty: 1, 2, 4, ..., K
-    subsets: int = 1  # teacher subsets averaged per size: disjoint first, then random
-    seeds: int = 1  # seeds of each student and of the baseline (read gains against seed noise)
+    subsets: int = 8  # teacher subsets averaged per size: disjoint first, then random. At
+    # K=8 one subset per size read "K=8 worse than K=2" from one draw of teachers 0.3 m apart;
+    # 8 make every size a mean with an sd, at 45 s of evaluation (docs/results/default-scaling.md)
+    seeds: int = 3  # seeds of each student and of the baseline: read the student's gain over
+    # its baseline against seed noise (one seed of the baseline moves its soft-mAP by 0.03)
     taus: list[float] = field(default_factory=list)  # students distilled (and ensembles read)
     # at each tau
     w_vars: list[float] = field(default_factory=list)  # students with the sampled DistillNLL
