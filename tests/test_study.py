@@ -136,7 +136,7 @@ def test_doubling_gains_pair_each_ensemble_with_the_halves_of_its_teachers():
     # higher-is-better metrics are signed so that a gain is positive: equal means gain nothing
     assert gains["K=2 → 4"]["soft-mAP/avg"] == pytest.approx((0.0, 0.0, 1))
     md = tables(results, plan)
-    assert "| step | n | minADE |" in md and "| K=2 → 4 | 1 | 0.150 |" in md
+    assert "| step | n | minADE |" in md and "| K=2 → 4 | 1 | +0.150 |" in md
     assert "Gain of each larger" not in tables(results)  # no plan, no pairs
 
 

@@ -133,11 +133,11 @@ def _present(summary: Summary) -> list[tuple[str, str, bool]]:
     return cols[:2] + best + cols[2:]
 
 
-def _cell(value: tuple[float, float, int] | None) -> str:
+def _cell(value: tuple[float, float, int] | None, sign: str = "") -> str:
     if value is None:
         return ""
     mean, sd, n = value
-    return f"{mean:.3f} ± {sd:.3f}" if n > 1 else f"{mean:.3f}"
+    return f"{mean:{sign}.3f} ± {sd:.3f}" if n > 1 else f"{mean:{sign}.3f}"
 
 
 def markdown(
@@ -145,18 +145,22 @@ def markdown(
     title: str = "",
     columns: tuple[tuple[str, str, bool], ...] = (),
     first: str = "model",
+    signed: bool = False,
 ) -> str:
     """One table: a row per group, `mean ± sd` over its replicas (seeds or teacher subsets);
-    `columns` (title, key, lower is better) where given, else the paper's that have values."""
+    `columns` (title, key, lower is better) where given, else the paper's that have values;
+    `signed`: means with their sign (gains)."""
     keys = {k for r in summary.values() for k in r}
     cols = [c for c in columns if c[1] in keys] if columns else _present(summary)
-    head = [first, "n", *(c[0] for c in cols)]
+    head, sign = [first, "n", *(c[0] for c in cols)], "+" if signed else ""
     lines = [f"**{title}**", ""] if title else []
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for group, metrics in summary.items():
         n = max((v[2] for v in metrics.values()), default=0)
         lines.append(
-            "| " + " | ".join([group, str(n), *(_cell(metrics.get(k)) for _, k, _ in cols)]) + " |"
+            "| "
+            + " | ".join([group, str(n), *(_cell(metrics.get(k), sign) for _, k, _ in cols)])
+            + " |"
         )
     return "\n".join(lines)
 
@@ -225,7 +229,7 @@ def tables(results: Results, plan: Sequence[Reading] = ()) -> str:
                 "(positive: better; n: pairs)"
             )
             cols = tuple(c for c in COLUMNS if c[1] != "rel-FLOPs")
-            parts.append(markdown(gains, title, cols, first="step"))
+            parts.append(markdown(gains, title, cols, first="step", signed=True))
     scaling = {g: m for g, m in summary.items() if SECTIONS[0][1](g) or is_physics(g)}
     if any(c[1] in m for m in scaling.values() for c in CLASS_COLUMNS):
         title = "Per class: minADE and MR-2m on left turns, right turns and U-turns"
