@@ -28,6 +28,16 @@ def _batch() -> dict[str, torch.Tensor]:
     return collate(synthetic.generate(0, 40, seed=5, sizes=SIZES))
 
 
+def _wrapped(a: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def _velocity_off_heading(batch: dict[str, torch.Tensor], moving: torch.Tensor) -> torch.Tensor:
+    """`[M]`: each moving target's last velocity direction minus its last heading."""
+    vel, heading = batch["hist_vel"][:, -1][moving], batch["hist_heading"][:, -1][moving]
+    return torch.atan2(vel[:, 1], vel[:, 0]) - heading
+
+
 def test_mirroring_twice_gives_the_batch_back_and_unflipped_rows_are_untouched() -> None:
     batch = _batch()
     flip = torch.arange(len(batch["fut_xy"])) % 3 == 0
@@ -51,14 +61,10 @@ def test_a_mirrored_example_is_the_original_with_y_and_headings_negated() -> Non
     for key in ("hist_valid", "agent_size", "agents_type", "map_type", "fut_valid"):
         assert torch.equal(out[key], batch[key]), key
     # velocity and heading stay consistent: a moving agent still faces along its velocity
-    vel, heading = out["hist_vel"][:, -1], out["hist_heading"][:, -1]
-    moving = vel.norm(dim=-1) > 1.0
+    moving = batch["hist_vel"][:, -1].norm(dim=-1) > 1.0
     assert moving.sum() > 10
-    along = torch.atan2(vel[moving, 1], vel[moving, 0]) - heading[moving]
-    before = batch["hist_vel"][:, -1][moving]
-    was = torch.atan2(before[:, 1], before[:, 0]) - batch["hist_heading"][:, -1][moving]
-    wrap = lambda a: torch.remainder(a + math.pi, 2 * math.pi) - math.pi  # noqa: E731
-    assert torch.allclose(wrap(along), -wrap(was), atol=1e-5)
+    along, was = _velocity_off_heading(out, moving), _velocity_off_heading(batch, moving)
+    assert torch.allclose(_wrapped(along), -_wrapped(was), atol=1e-5)
 
 
 def test_a_mirrored_left_turn_is_a_right_turn() -> None:
@@ -88,10 +94,6 @@ TURNED_HEADINGS = {"hist_heading", "fut_heading", "agents_heading", "agents_fut_
 # Points whose distances a rotation keeps, with their masks (lights: valid at any step).
 POINTS = {"hist_xy": "hist_valid", "fut_xy": "fut_valid", "agents_xy": "agents_valid",
           "agents_fut_xy": "agents_fut_valid", "map_xy": "map_valid"}  # fmt: skip
-
-
-def _wrapped(a: torch.Tensor) -> torch.Tensor:
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
 def _distill_batch() -> dict[str, torch.Tensor]:
@@ -189,13 +191,9 @@ def test_turning_keeps_distances_speeds_and_the_velocity_heading_agreement() -> 
         torch.testing.assert_close(
             out[key].norm(dim=-1), batch[key].norm(dim=-1), atol=1e-4, rtol=0
         )
-    vel, heading = out["hist_vel"][:, -1], out["hist_heading"][:, -1]
-    moving = vel.norm(dim=-1) > 1.0
+    moving = batch["hist_vel"][:, -1].norm(dim=-1) > 1.0  # speeds are kept: the same rows
     assert moving.sum() > 10
-    along = torch.atan2(vel[moving, 1], vel[moving, 0]) - heading[moving]
-    before = batch["hist_vel"][:, -1][moving]
-    was = torch.atan2(before[:, 1], before[:, 0]) - batch["hist_heading"][:, -1][moving]
-    assert _same_angles(along, was)
+    assert _same_angles(_velocity_off_heading(out, moving), _velocity_off_heading(batch, moving))
 
 
 def test_the_velocity_fan_turns_with_the_example() -> None:

@@ -17,7 +17,7 @@ import time
 import urllib.error
 import urllib.request
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -363,16 +363,23 @@ class _Followed:
         return time.perf_counter() - t0
 
 
-def _driver(output: str) -> int:
-    """The pid of the driver (`python -m orchestration.run ... output=<output>`) running here."""
+def _pid(matches: Callable[[list[bytes]], bool], what: str) -> int:
+    """The pid of the process running here whose argv `matches`."""
     for proc in Path("/proc").iterdir():
         try:
             argv = (proc / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if argv[1:3] == [b"-m", b"orchestration.run"] and f"output={output}".encode() in argv:
+        if matches(argv):
             return int(proc.name)
-    raise AssertionError(f"no driver of {output} runs")
+    raise AssertionError(f"no {what} runs")
+
+
+def _driver(output: str) -> int:
+    """The pid of the driver (`python -m orchestration.run ... output=<output>`) running here."""
+    flag = f"output={output}".encode()
+    run = [b"-m", b"orchestration.run"]
+    return _pid(lambda a: a[1:3] == run and flag in a, f"driver of {output}")
 
 
 def test_a_job_whose_driver_dies_resumes_when_submitted_again(
@@ -567,14 +574,10 @@ def test_wrong_credentials_fail_at_start(guarded_bucket, monkeypatch):
 
 def _raylet(temp: str) -> int:
     """The pid of the raylet of the node whose temp dir is `temp`."""
-    for proc in Path("/proc").iterdir():
-        try:
-            argv = (proc / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if argv[0].endswith(b"/raylet") and any(temp.encode() in a for a in argv):
-            return int(proc.name)
-    raise AssertionError(f"no raylet runs under {temp}")
+    under = temp.encode()
+    return _pid(
+        lambda a: a[0].endswith(b"/raylet") and any(under in x for x in a), f"raylet under {temp}"
+    )
 
 
 def test_a_lost_node_s_teacher_resumes_on_the_other(s3_bucket, mlflow_s3_server, tmp_path):

@@ -20,16 +20,12 @@ import argparse
 import numpy as np
 import torch
 
-from benchmarks.studies.bench_sharpen import COLUMNS, teacher_paths
+from benchmarks.studies.bench_sharpen import COLUMNS, finished_run
 from metrics import WomdAccumulator
 from metrics.displacement import brier_min_fde, min_ade, min_fde
 from models.ensemble import mix
 from models.wayformer import INPUT_KEYS
-from orchestration.config import load
-from orchestration.runtime.checkpoints import load_models
-from orchestration.runtime.outputs import data_dir
 from orchestration.stages.evaluate import womd_config, womd_update
-from orchestration.stages.prepare import prepare
 from orchestration.stages.study import reduce_modes, subsets
 from scenes.shards import iter_batches
 
@@ -42,10 +38,7 @@ def main() -> None:
     parser.add_argument("--subsets", type=int, default=4, help="subsets per size (K=1: all K)")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    cfg = load(args.overrides)
-    manifest = prepare(cfg, data_dir(cfg))
-    teachers = load_models(teacher_paths(cfg, manifest))
+    cfg, manifest, teachers = finished_run(args.overrides)
     how, n = cfg.scored_reduction(), cfg.eval.num_modes
     plan = [(k, s) for k in cfg.eval_sizes() for s in subsets(cfg.K, k, args.subsets, cfg.seed)]
     plan += [(1, (i,)) for i in range(args.subsets, cfg.K)]  # every single teacher

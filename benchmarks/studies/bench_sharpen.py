@@ -54,14 +54,20 @@ def teacher_paths(cfg: Config, manifest: dict) -> list[str]:
     return paths
 
 
+def finished_run(overrides: list[str]) -> tuple[Config, dict, list[torch.nn.Module]]:
+    """The config, data manifest and K teachers of the finished run these overrides name (one
+    torch thread: the benchmarks read the teachers on one core)."""
+    torch.set_num_threads(1)
+    cfg = load(overrides)
+    manifest = prepare(cfg, data_dir(cfg))
+    return cfg, manifest, load_models(teacher_paths(cfg, manifest))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    cfg = load(args.overrides)
-    manifest = prepare(cfg, data_dir(cfg))
-    teachers = load_models(teacher_paths(cfg, manifest))
+    cfg, manifest, teachers = finished_run(args.overrides)
     half = cfg.K // 2
     sets = {
         f"teachers 0-{half - 1}": range(half),

@@ -295,6 +295,12 @@ class Config:
         aggregation with `eval.select`'s picks."""
         return replace(self.ensemble.reduction(), select=self.eval.select)
 
+    def scored_split(self) -> str:
+        """The name of what stage 5 scores: `eval.split`, or `val-seed7` for the val rows drawn
+        with `eval.val_seed=7` (its metric prefix and results folder)."""
+        split = self.eval.split
+        return split if self.eval.val_seed < 0 else f"{split}-seed{self.eval.val_seed}"
+
     def teacher_seeds(self) -> list[int]:
         """The K teachers' seeds."""
         return list(self.seeds[: self.K]) if self.seeds else [self.seed + i for i in range(self.K)]

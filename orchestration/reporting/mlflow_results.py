@@ -46,10 +46,8 @@ def log_runs(
     Returns:
         Ensemble group -> its run id.
     """
-    split = cfg.eval.split
-    data = DataInput.split(data_name(read), split, manifest, "evaluation")
-    if read is not cfg:  # a second draw: `val-seed7/minADE` beside the model's `val/minADE`
-        split = f"{split}-seed{read.data.seed}"
+    data = DataInput.split(data_name(read), cfg.eval.split, manifest, "evaluation")
+    split = cfg.scored_split()  # a second draw: `val-seed7/minADE` beside `val/minADE`
     for name, metrics in results.items():
         if name in trained:
             flops = {"rel-FLOPs": metrics["rel-FLOPs"]} if "rel-FLOPs" in metrics else {}

@@ -88,9 +88,7 @@ def eval_cache(output: str, key: str) -> str:
 def results_dir(cfg: Config) -> Path:
     """Where a local run copies its results: `<output>/results` for val, else `results-<split>`
     (`results-val-seed7` for the val rows drawn with `eval.val_seed=7`)."""
-    split = cfg.eval.split
-    if cfg.eval.val_seed >= 0:
-        split = f"{split}-seed{cfg.eval.val_seed}"
+    split = cfg.scored_split()
     return Path(cfg.output) / ("results" if split == "val" else f"results-{split}")
 
 
