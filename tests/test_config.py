@@ -94,7 +94,9 @@ def test_students_train_their_own_epochs_and_a_model_keeps_its_key_whichever_fie
         assert t.lr_of("student") == t.lr_of("teacher") == t.lr
     slow = load(["train.teacher_lr=1e-3"]).train  # teachers alone at their own rate
     assert [slow.lr_of(r) for r in roles] == [1e-3, cfg.train.lr, cfg.train.lr]
-    assert [cfg.train.lr_of(r) for r in roles] == [cfg.train.lr] * 3  # the default: one rate
+    # the default: teachers at their own rate, the shorter students at `lr`
+    assert [cfg.train.lr_of(r) for r in roles] == [cfg.train.teacher_lr, cfg.train.lr, cfg.train.lr]
+    assert cfg.train.teacher_lr < cfg.train.lr
 
     def key(role: str, *overrides: str) -> str:
         c = load(list(overrides))
@@ -104,10 +106,11 @@ def test_students_train_their_own_epochs_and_a_model_keeps_its_key_whichever_fie
     assert key("baseline") == key("baseline", "train.epochs=3", "train.student_epochs=0")
     assert key("baseline") != key("baseline", "train.student_epochs=4")
     assert key("teacher") == key("teacher", "train.student_epochs=5")  # not a teacher's
-    # the rate likewise: a teacher at 4e-3 is the same model whichever field set it
-    assert key("teacher") == key("teacher", "train.lr=1e-3", "train.teacher_lr=4e-3")
-    assert key("teacher") != key("teacher", "train.teacher_lr=2e-3")
-    assert key("baseline") == key("baseline", "train.teacher_lr=2e-3")  # not a baseline's
+    # the rate likewise: a teacher at 3e-3 is the same model whichever field set it
+    assert key("teacher") == key("teacher", "train.lr=3e-3", "train.teacher_lr=0")
+    assert key("teacher") == key("teacher", "train.lr=1e-3")  # the students' rate is not its
+    assert key("teacher") != key("teacher", "train.teacher_lr=4e-3")
+    assert key("baseline") == key("baseline", "train.teacher_lr=4e-3")  # not a baseline's
 
 
 @pytest.mark.parametrize("name", list(PRESETS))

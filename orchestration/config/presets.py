@@ -40,7 +40,13 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {
         "data": {"num_scenes": 40, "max_agents": 8, "max_polylines": 32},
         "defaults": [{"override /model": "tiny"}, {"override /student": "tiny"}],
-        "train": {"epochs": 1, "student_epochs": 0, "batch_size": 32, "val_examples": 64},
+        "train": {
+            "epochs": 1,
+            "student_epochs": 0,
+            "teacher_lr": 0,
+            "batch_size": 32,
+            "val_examples": 64,
+        },
         "ensemble": {"batch_size": 64},
         "eval": {"batch_size": 64},
         "scaling": {"subsets": 1, "seeds": 1},
@@ -60,7 +66,7 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         "K": 8,
         "data": {"num_scenes": 3000},
         "model": {"num_modes": 6},
-        "train": {"epochs": 14, "student_epochs": 0, "lr": 2e-3},
+        "train": {"epochs": 14, "student_epochs": 0, "lr": 2e-3, "teacher_lr": 0},
         "distill": {"from_sizes": [1, 4, 8]},
         "scaling": {
             "sizes": [1, 2, 4, 8],
@@ -92,8 +98,8 @@ RUN_PRESETS: dict[str, dict[str, Any]] = {
         # 12 epochs (5,592 steps with eth held out): on the eth and hotel folds' val the
         # teachers' best-of-20 falls from 0.221 / 0.220 after one epoch to 0.196 / 0.199 after
         # 12, still falling; no rotation: turned examples end 0.012 m worse on both
-        # (docs/results/eth-ucy.md)
-        "train": {"epochs": 12, "student_epochs": 0},
+        # (docs/results/eth-ucy.md); every model at `lr`, 4e-3
+        "train": {"epochs": 12, "student_epochs": 0, "teacher_lr": 0},
         # 0.25 m: of 0.125, 0.25, 0.5 and 1, the best K=4 ensemble best-of-20 on the five
         # scenes' val, with 2-epoch teachers and with 12-epoch ones (0.125 m reads 0.001 m
         # better at minADE6 with the latter; 1 m has the best brier-minFDE6 and MR:

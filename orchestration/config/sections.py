@@ -101,9 +101,11 @@ class TrainConfig:
     lr: float = 4e-3  # chosen on val by a learning-curve sweep
     # (docs/results/default-run.md); the paper's 2e-4 is
     # for 1M steps at batch 256
-    teacher_lr: float = 0.0  # the teachers' rate (0: `lr`): a longer schedule wants a lower
-    # rate (at 4,800 steps 2e-3 beats 4e-3 by 0.27 m: docs/results/synthetic-study.md), the
-    # short students keep `lr`
+    teacher_lr: float = 3e-3  # the teachers' rate (0: `lr`). The 8 default teachers' val
+    # minADE spreads by seed 0.146 m (sd) at 4e-3, 0.069 at 3e-3 and 0.051 at 2e-3; at 3e-3 the
+    # K=8 ensemble gains at every doubling on minADE, minFDE and brier-minFDE and the K=2
+    # student is ahead of its baseline on all five metrics, which at 2e-3 it is not
+    # (docs/results/default-scaling.md); the smaller, shorter students keep `lr`
     warmup_steps: int = 100  # linear warm-up, then linear decay to 0
     weight_decay: float = 0.01
     grad_clip: float = 0.25  # 1.0 let one seed in four plateau at 0.82x the fan
