@@ -103,8 +103,8 @@ class TrainConfig:
     # for 1M steps at batch 256
     teacher_lr: float = 3e-3  # the teachers' rate (0: `lr`). The 8 default teachers' val
     # minADE spreads by seed 0.146 m (sd) at 4e-3, 0.069 at 3e-3 and 0.051 at 2e-3; at 3e-3 the
-    # K=8 ensemble gains at every doubling on minADE, minFDE and brier-minFDE and the K=2
-    # student is ahead of its baseline on all five metrics, which at 2e-3 it is not
+    # K=8 ensemble's minFDE and brier-minFDE fall at every doubling on two draws of val rows and
+    # the K=2 student is ahead of its baseline on all five metrics, which at 2e-3 it is not
     # (docs/results/default-scaling.md); the smaller, shorter students keep `lr`
     warmup_steps: int = 100  # linear warm-up, then linear decay to 0
     weight_decay: float = 0.01

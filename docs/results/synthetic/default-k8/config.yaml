@@ -52,7 +52,7 @@ train:
   student_epochs: 3
   batch_size: 64
   lr: 0.004
-  teacher_lr: 0.0
+  teacher_lr: 0.003
   warmup_steps: 100
   weight_decay: 0.01
   grad_clip: 0.25
