@@ -265,7 +265,7 @@ def test_the_loop_turns_the_share_of_examples_it_is_told_and_redraws_each_epoch(
 
 
 # The keys of these models before `train.rotate` existed: a run without rotation keeps them
-# (and with them its trained models and MLflow runs).
+# (and with them its trained models and MLflow runs). Teachers at 4e-3, their rate then.
 KEYS_BEFORE = {
     (): "bdf8043e2ed8",
     ("train.mirror=0.5",): "3ebc9920df61",
@@ -275,7 +275,7 @@ KEYS_BEFORE = {
 
 @pytest.mark.parametrize("overrides", list(KEYS_BEFORE))
 def test_a_run_without_rotation_keeps_its_models_key(overrides: tuple[str, ...]) -> None:
-    cfg = load(list(overrides))
+    cfg = load(["train.teacher_lr=4e-3", *overrides])
     assert train_key(cfg, "teacher", "data", cfg.teacher_models()[0], 0) == KEYS_BEFORE[overrides]
 
 
