@@ -1,4 +1,4 @@
-"""The synthetic study's ensembles over K, pooled from two draws of 8 teachers.
+"""Ensembles over K pooled from draws of 8 teachers: the synthetic study's, by default.
 
 Two runs of the `study` preset trained teacher seeds 0-7 and 8-15; each read its ensembles over
 disjoint subsets first (`orchestration.stages.study.subsets`: ensemble-K=k#i holds the run's
@@ -6,13 +6,16 @@ teachers i*k .. (i+1)*k - 1 while i < 8 // k). This pools the disjoint subsets o
 16 / 8 / 4 / 2 of them for K = 1 / 2 / 4 / 8, and pairs every disjoint ensemble of 2k teachers
 with the two ensembles of k that halve it: its gain over their mean is a step of K read on the
 same teachers. Rows are mean ± sd (population, as the runs' own tables). The tables are those
-of docs/results/synthetic-study.md.
+of docs/results/synthetic-study.md; other runs' results folders (one per draw, each of 8
+teachers, e.g. the default recipe's in docs/results/default-scaling.md) pool the same way.
 
     python docs/teacher_draws.py    # prints the tables, writes ensemble-vs-k.png beside seeds 8-15
+    python docs/teacher_draws.py --title "Default recipe" FOLDER FOLDER   # ... beside the last
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
 import statistics
 from pathlib import Path
@@ -23,10 +26,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 HERE = Path(__file__).parent / "results"
-DRAWS = {  # label -> the run's results.csv
-    "seeds 0-7": HERE / "synthetic" / "k8-6mode-seeds0-7" / "results.csv",
-    "seeds 8-15": HERE / "synthetic" / "k8-6mode-seeds8-15" / "results.csv",
-}
+STUDY = [HERE / "synthetic" / "k8-6mode-seeds0-7", HERE / "synthetic" / "k8-6mode-seeds8-15"]
 TEACHERS = 8  # per draw
 SIZES = (1, 2, 4, 8)
 # the tables' metric -> its column in results.csv; True where lower is better
@@ -62,7 +62,12 @@ def mean_sd(values: list[float]) -> tuple[float, float]:
 
 
 def main() -> None:
-    draws = {label: read(path) for label, path in DRAWS.items()}
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("folders", nargs="*", type=Path, default=STUDY,
+                        help="results folders, one per draw of 8 teachers")  # fmt: skip
+    parser.add_argument("--title", default="Synthetic study")
+    args = parser.parse_args()
+    draws = {folder.name: read(folder / "results.csv") for folder in args.folders}
     print("| ensemble | n | " + " | ".join(METRICS) + " |\n|---|---|" + "---|" * len(METRICS))
     for k in SIZES:
         pooled = [e for rows in draws.values() for e in disjoint(rows, k)]
@@ -83,14 +88,15 @@ def main() -> None:
                     gains[m].append((half - whole[m]) if lower else (whole[m] - half))
         text = [f"{mu:+.3f} ± {sd:.3f}" for mu, sd in (mean_sd(g) for g in gains.values())]
         print(f"| {k} → {2 * k} | {len(gains['minADE'])} | " + " | ".join(text) + " |")
-    plot(draws)
+    plot(draws, args.title, args.folders[-1] / "ensemble-vs-k.png")
 
 
-def plot(draws: dict) -> None:
+def plot(draws: dict, title: str, out: Path) -> None:
     """minADE and soft-mAP against K: every disjoint ensemble a dot, each draw a colour, the
     pooled means in black."""
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    for (label, rows), colour in zip(draws.items(), ("tab:blue", "tab:orange"), strict=True):
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for (label, rows), colour in zip(draws.items(), colours, strict=False):
         for ax, metric in zip(axes, ("minADE", "soft-mAP"), strict=True):
             for j, k in enumerate(SIZES):
                 ys = [e[metric] for e in disjoint(rows, k)]
@@ -103,7 +109,7 @@ def plot(draws: dict) -> None:
             statistics.fmean(e[metric] for rows in draws.values() for e in disjoint(rows, k))
             for k in SIZES
         ]
-        ax.plot(SIZES, pooled, color="black", lw=2, label="both draws")
+        ax.plot(SIZES, pooled, color="black", lw=2, label="all draws")
     for ax, metric in zip(axes, ("minADE [m] (lower is better)", "soft-mAP (higher is better)"),
                           strict=True):  # fmt: skip
         ax.set_xscale("log", base=2)
@@ -111,10 +117,9 @@ def plot(draws: dict) -> None:
         ax.set_xlabel("teachers in the ensemble (K)")
         ax.set_title(metric, fontsize=10)
     axes[0].legend(fontsize=8)
-    fig.suptitle("Synthetic study, val, 6 modes: disjoint ensembles of two draws of 8 teachers",
+    fig.suptitle(f"{title}, val, 6 modes: disjoint ensembles of {len(draws)} draws of 8 teachers",
                  fontsize=10)  # fmt: skip
     fig.tight_layout()
-    out = DRAWS["seeds 8-15"].parent / "ensemble-vs-k.png"
     fig.savefig(out.with_suffix(".tmp.png"), dpi=120)
     out.with_suffix(".tmp.png").rename(out)
     print(f"\nwrote {out}")
