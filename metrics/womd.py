@@ -10,7 +10,9 @@ Report keys, ``{metric}/{horizon}/{type}`` with horizons named by seconds (``3s`
   ``mAP``, ``soft-mAP``;
 - types ``VEHICLE``, ``PEDESTRIAN``, ``CYCLIST``, and ``OTHER`` for object type 0;
 - ``{metric}/{horizon}/avg``: mean over vehicles, pedestrians and cyclists (OTHER excluded, as on
-  the leaderboard); ``{metric}/avg``: mean over all those (horizon, type) cells.
+  the leaderboard); ``{metric}/avg``: mean over all those (horizon, type) cells;
+- ``objects/{type}``: the examples of each type, so a reader can weigh the equal-weight averages
+  (a type of 28 objects moves ``{metric}/avg`` as much as one of 1,525).
 
 A cell with no measurement (e.g. every ground truth invalid at that horizon) is left out, where
 the official code would report 0.0 and pull the averages down; the averages cover the cells there.
@@ -155,6 +157,9 @@ class WomdAccumulator:
         state = self.state()
         report: dict[str, float] = {}
         present = [t for t in OBJECT_TYPE_NAMES if (state["object_type"] == t).any()]
+        for object_type in present:
+            count = (state["object_type"] == object_type).sum()
+            report[f"objects/{OBJECT_TYPE_NAMES[object_type]}"] = float(count)
         for h, horizon in enumerate(self.config.horizon_names):
             for object_type in present:
                 rows = state["object_type"] == object_type

@@ -244,7 +244,7 @@ def test_all_invalid_ground_truth_counts_only_for_overlap():
     alone = womd_metrics(**empty, overlap=other_agent(empty, (15.0, 30.0)))
     assert set(alone) == {
         f"OverlapRate/{h}/{t}" for h in ("3s", "5s", "8s") for t in ("VEHICLE", "avg")
-    } | {"OverlapRate/avg"}
+    } | {"OverlapRate/avg", "objects/VEHICLE"}
 
 
 def two_object_map_case():
@@ -368,6 +368,17 @@ def slice_inputs(inputs, overlap, start, stop):
     part = {k: v[start:stop] for k, v in inputs.items()}
     fields = {k: getattr(overlap, k)[start:stop] for k in overlap.__dataclass_fields__}
     return part, OverlapInputs(**fields)
+
+
+def test_counts_every_object_of_each_type_measured_or_not():
+    # Three vehicles and a cyclist; one vehicle's future all invalid (no metric measures it,
+    # but it is an object of the split all the same). No pedestrian: no count for them.
+    inputs = cat(straight(batch=3), straight(batch=1))
+    inputs["object_type"][3] = 3
+    inputs["valid"][0] = False
+    report = womd_metrics(**inputs)
+    assert report["objects/VEHICLE"] == 3.0 and report["objects/CYCLIST"] == 1.0
+    assert "objects/PEDESTRIAN" not in report
 
 
 def test_results_do_not_depend_on_batching_or_merging():

@@ -140,6 +140,32 @@ def test_doubling_gains_pair_each_ensemble_with_the_halves_of_its_teachers():
     assert "Gain of each larger" not in tables(results)  # no plan, no pairs
 
 
+def test_type_table_reads_each_agent_type_over_its_horizons_with_its_count():
+    # Teacher i misses vehicles at 3s / 5s i / 10 and i / 10 + 0.2 (mean i / 10 + 0.1), and
+    # pedestrians at 0.5 whatever i; an ensemble reads like its members' mean minus 0.05 on
+    # vehicles, so vehicles gain 0.05 at every doubling and pedestrians nothing.
+    cfg = load(["K=4", "scaling.subsets=3"])
+    plan = readings(cfg)
+    results = {}
+    for r in plan:
+        mean = sum(r.members) / len(r.members) / 10 - (0.05 if len(r.members) > 1 else 0.0)
+        results[r.name] = {
+            "MissRate/3s/VEHICLE": mean,
+            "MissRate/5s/VEHICLE": mean + 0.2,
+            "MissRate/3s/PEDESTRIAN": 0.5,
+            "objects/VEHICLE": 1511.0,
+            "objects/PEDESTRIAN": 40.0,
+        }
+    md = tables(results, plan)
+    assert "(objects: 1,511 vehicle, 40 pedestrian)" in md
+    assert "| MR vehicle | MR pedestrian |" in md and "MR cyclist" not in md
+    # teachers 0, 1, 2 are the K=1 subsets: vehicles 0.1, 0.2, 0.3 -> 0.200 ± 0.082 (sd over 3)
+    assert "| ensemble-K=1 | 3 | 0.200 ± 0.082 | 0.500 ± 0.000 |" in md
+    per_type = md[md.index("per type") :]
+    assert "| K=1 → 2 | 1 | +0.050 | +0.000 |" in per_type
+    assert "| K=2 → 4 | 1 | +0.000 | +0.000 |" in per_type  # the -0.05 is the same at 2 and 4
+
+
 @pytest.mark.parametrize("lo,hi", [(0.37, 1.0), (0.115, 8.0), (0.05, 30.0)])
 def test_rel_flops_axis_labels_are_plain_and_apart(lo, hi):
     # one panel of scaling.png: the default log axis labelled every minor tick as 4x10^-1, 2x10^0

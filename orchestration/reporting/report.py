@@ -25,6 +25,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
+from metrics.womd_config import AVERAGED_OBJECT_TYPES, OBJECT_TYPE_NAMES
 from orchestration.stages.study import CLASSES, PER_CLASS, PHYSICS, Reading, Results, group_of
 
 # (column title, result key, lower is better)
@@ -50,6 +51,17 @@ CLASS_COLUMNS = tuple(
     (f"{metric} {label.replace('_', ' ')}", f"{metric}-{label}", True)
     for label in CLASSES
     for metric in PER_CLASS
+)
+
+# WOMD's MR and soft-mAP weigh the three agent types equally, whatever their counts: on the
+# default world's val split 28 pedestrians and 46 cyclists against 1,525 vehicles, so one
+# pedestrian's miss moves MR by 0.012. Their table per type (each the mean over the horizons)
+# shows which type moves an average.
+TYPES = tuple(OBJECT_TYPE_NAMES[t] for t in AVERAGED_OBJECT_TYPES)
+TYPE_COLUMNS = tuple(
+    (f"{title} {name.lower()}", f"{key}/{name}", lower)
+    for title, key, lower in (("MR", "MissRate", True), ("soft-mAP", "soft-mAP", False))
+    for name in TYPES
 )
 
 # The tables of a study: (title, which groups). The first is the paper's table.
@@ -177,7 +189,32 @@ def _halves(whole: Reading, smaller: list[Reading]) -> list[Reading]:
     return picked if used == set(whole.members) else []
 
 
-def doubling_gains(results: Results, plan: Sequence[Reading]) -> Summary:
+def type_means(metrics: dict[str, float]) -> dict[str, float]:
+    """`TYPE_COLUMNS`' keys of one report: each type's mean over the horizons it has
+    (`MissRate/3s/VEHICLE`, `/5s/`, `/8s/` -> `MissRate/VEHICLE`)."""
+    out = {}
+    for _, key, _ in TYPE_COLUMNS:
+        metric, _, object_type = key.partition("/")
+        cells = [v for k, v in metrics.items() if _cell_of(k) == (metric, object_type)]
+        if cells:
+            out[key] = float(np.mean(cells))
+    return out
+
+
+def with_type_means(results: Results) -> Results:
+    """`results` with each report's `type_means` added."""
+    return {name: {**metrics, **type_means(metrics)} for name, metrics in results.items()}
+
+
+def _cell_of(key: str) -> tuple[str, str] | None:
+    """(metric, type) of a `metric/horizon/type` key, else None."""
+    parts = key.split("/")
+    return (parts[0], parts[2]) if len(parts) == 3 else None
+
+
+def doubling_gains(
+    results: Results, plan: Sequence[Reading], columns: Sequence[tuple[str, str, bool]] = COLUMNS
+) -> Summary:
     """What each step up in ensemble size gains on the same teachers: every ensemble of the
     larger size against the mean of the smaller ensembles that partition its teachers (K=8
     against its two K=4 halves), signed so that positive is better; mean, sd and count over
@@ -199,7 +236,7 @@ def doubling_gains(results: Results, plan: Sequence[Reading]) -> Summary:
             parts = _halves(whole, by_size[k])
             if not parts or whole.name not in results:
                 continue
-            for _, key, lower in COLUMNS:
+            for _, key, lower in columns:
                 values = [results.get(p.name, {}).get(key, math.nan) for p in parts]
                 gain = float(np.mean(values)) - results[whole.name].get(key, math.nan)
                 if key != "rel-FLOPs" and math.isfinite(gain):
@@ -215,6 +252,7 @@ def tables(results: Results, plan: Sequence[Reading] = ()) -> str:
     """Every section of the study that has results, as markdown tables; after the first, the
     gain of each step up in ensemble size on the same teachers (`doubling_gains` over `plan`,
     the run's readings)."""
+    results = with_type_means(results)
     summary = summarise(results)
     parts = []
     for title, belongs in SECTIONS:
@@ -231,10 +269,29 @@ def tables(results: Results, plan: Sequence[Reading] = ()) -> str:
             cols = tuple(c for c in COLUMNS if c[1] != "rel-FLOPs")
             parts.append(markdown(gains, title, cols, first="step", signed=True))
     scaling = {g: m for g, m in summary.items() if SECTIONS[0][1](g) or is_physics(g)}
+    if any(c[1] in m for m in scaling.values() for c in TYPE_COLUMNS):
+        parts.append(markdown(scaling, _type_title(summary), TYPE_COLUMNS))
+        gains = doubling_gains(results, plan, TYPE_COLUMNS)
+        if gains:
+            title = "Gain of each larger ensemble per type (positive: better; n: pairs)"
+            parts.append(markdown(gains, title, TYPE_COLUMNS, first="step", signed=True))
     if any(c[1] in m for m in scaling.values() for c in CLASS_COLUMNS):
         title = "Per class: minADE and MR-2m on left turns, right turns and U-turns"
         parts.append(markdown(scaling, title, CLASS_COLUMNS))
     return "\n\n".join(parts)
+
+
+def _type_title(summary: Summary) -> str:
+    """The per-type table's title, with each type's objects where the results count them."""
+    counts = {}
+    for metrics in summary.values():
+        for name in TYPES:
+            if f"objects/{name}" in metrics:
+                counts[name] = int(metrics[f"objects/{name}"][0])
+    title = "By agent type: MR and soft-mAP, each type's mean over the horizons"
+    if counts:
+        title += " (objects: " + ", ".join(f"{n:,} {t.lower()}" for t, n in counts.items()) + ")"
+    return title
 
 
 def write_csv(results: Results, path: Path) -> None:
