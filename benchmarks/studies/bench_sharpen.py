@@ -2,6 +2,8 @@
 
     python -m benchmarks.studies.bench_sharpen preset=study output=runs/k8b K=8 "seeds=[8,...,15]"
         # the overrides of a finished run: its teachers are read from <output>/models/
+    python -m benchmarks.studies.bench_sharpen K=8 output=runs/default \
+        eval.split=train eval.val_seed=1  # the default's K=8 on 14k rows of the seed-1 world
 
 On the synthetic study (docs/results/synthetic-study.md) soft-mAP falls from K=4 to K=8 in both
 draws of teachers, while minADE, MR, brier-minFDE and NLL improve. soft-mAP ranks every agent's
@@ -10,7 +12,9 @@ because their confidences rank worse. This benchmark separates the two: it reads
 of the run's first half of teachers, its second half and all of them (mixed at tau 1 and reduced
 to `eval.num_modes` as the run reads them), then sharpens each reduced mixture's weights, pi ∝
 pi^(1/t), which leaves its trajectories (and so minADE) as they are. If the whole ensemble's
-soft-mAP at some t passes its halves' at their best t, what it lost was calibration.
+soft-mAP at some t passes its halves' at their best t, what it lost was calibration. WOMD's
+soft-mAP is the mean over vehicles, pedestrians and cyclists with equal weight, so the second
+table gives each type's (mean over the horizons) and its mean top-mode weight.
 """
 
 from __future__ import annotations
@@ -22,14 +26,16 @@ import torch
 
 from metrics import WomdAccumulator
 from metrics.displacement import min_ade
+from metrics.womd_config import AVERAGED_OBJECT_TYPES, OBJECT_TYPE_NAMES
 from models.ensemble import mix
 from models.wayformer import INPUT_KEYS
 from orchestration.config import Config, load
+from orchestration.reporting.report import type_means
 from orchestration.runtime.checkpoints import load_models
 from orchestration.runtime.outputs import data_dir, record_path
 from orchestration.stages.evaluate import womd_config, womd_update
 from orchestration.stages.jobs import train_key
-from orchestration.stages.prepare import prepare
+from orchestration.stages.prepare import prepare, scored
 from orchestration.stages.study import reduce_modes
 from scenes.shards import iter_batches, read_json
 
@@ -77,19 +83,24 @@ def main() -> None:
     how, n = cfg.scored_reduction(), cfg.eval.num_modes
     womd = {(s, t): WomdAccumulator(womd_config(cfg.data.dt)) for s in sets for t in SHARPEN}
     ade, top = {s: [] for s in sets}, {s: [] for s in sets}
-    paths = [s["path"] for s in manifest["splits"][cfg.eval.split]["shards"]]
+    kinds = []
+    read_cfg, read_manifest = scored(cfg, manifest)  # eval.val_seed's rows where it is set
+    paths = [s["path"] for s in read_manifest["splits"][cfg.eval.split]["shards"]]
     with torch.no_grad():
         for batch in iter_batches(paths, cfg.eval.batch_size, COLUMNS):
             inputs = {k: batch[k] for k in INPUT_KEYS}
             outputs = [m(inputs) for m in teachers]
+            kinds.append(batch["agent_type"])
             for name, members in sets.items():
                 full = mix([teachers[i] for i in members], [outputs[i] for i in members], 1.0)
-                scored = reduce_modes(full, n, how)
-                ade[name].append(min_ade(scored.mean, batch["fut_xy"], batch["fut_valid"]))
-                top[name].append(scored.probs().max(-1).values)
+                reduced = reduce_modes(full, n, how)
+                ade[name].append(min_ade(reduced.mean, batch["fut_xy"], batch["fut_valid"]))
+                top[name].append(reduced.probs().max(-1).values)
                 for t in SHARPEN:
-                    womd_update(womd[(name, t)], scored.with_temperature(t), batch, cfg.data.dt)
-    print(f"\n{cfg.eval.split}, {n} modes; soft-mAP with the weights sharpened, pi^(1/t)\n")
+                    womd_update(womd[(name, t)], reduced.with_temperature(t), batch, cfg.data.dt)
+    rows = sum(len(k) for k in kinds)
+    print(f"\n{read_cfg.scored_split()} ({rows} rows, data.seed {read_cfg.data.seed}), {n} modes")
+    print("soft-mAP with the weights sharpened, pi^(1/t)\n")
     head = ["ensemble", "minADE", "mean top-mode weight", *(f"soft-mAP, t={t:g}" for t in SHARPEN)]
     print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
     for name in sets:
@@ -97,6 +108,19 @@ def main() -> None:
         cells.append(f"{float(torch.cat(top[name]).mean()):.3f}")
         cells += [f"{womd[(name, t)].compute()['soft-mAP/avg']:.4f}" for t in SHARPEN]
         print(f"| {name} | " + " | ".join(cells) + " |")
+
+    kind = torch.cat(kinds)
+    print("\nPer type: objects; mean top-mode weight; soft-mAP at each t (mean over horizons)\n")
+    head = ["ensemble", "type", "objects", "top-mode weight", *(f"t={t:g}" for t in SHARPEN)]
+    print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for name in sets:
+        weight = torch.cat(top[name])
+        reports = [type_means(womd[(name, t)].compute()) for t in SHARPEN]
+        for code in AVERAGED_OBJECT_TYPES:
+            label, rows = OBJECT_TYPE_NAMES[code], kind == code
+            cells = [str(int(rows.sum())), f"{float(weight[rows].mean()):.3f}"]
+            cells += [f"{r[f'soft-mAP/{label}']:.4f}" for r in reports]
+            print(f"| {name} | {label.lower()} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
