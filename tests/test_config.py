@@ -170,6 +170,7 @@ def test_every_model_preset_is_valid(name):
         ("train.teacher_lr=-1", "train.teacher_lr"),
         ("eval.best_of=-1", "eval.best_of"),
         ("eval.val_seed=-2", "eval.val_seed"),
+        ("eval.iterations=-2", "eval.iterations"),
         ("data=av2 data.root=/raw eval.val_seed=3", "eval.val_seed"),  # real data: own splits
         ("eval.split=a/b", "eval.split"),
     ],

@@ -94,6 +94,13 @@ def test_study_plan_covers_every_sweep():
     assert how["ensemble-select=cover#0"] == replace(cfg.scored_reduction(), select="cover")
     assert how["ensemble-K=8#0"] == cfg.scored_reduction()  # k-means by default
     assert cfg.scored_reduction().select == cfg.eval.select != cfg.ensemble.select
+    # eval.iterations reads without the targets' k-means; -1 (the default) keeps it
+    assert cfg.scored_reduction().iterations == cfg.ensemble.iterations == 2
+    base, alone = load(["K=8"]), load(["K=8", "eval.iterations=0"])
+    assert alone.scored_reduction() == replace(base.scored_reduction(), iterations=0)
+    assert alone.ensemble == base.ensemble  # the targets are aggregated as before
+    reads = {r.name: r.reduction for r in readings(alone)}
+    assert reads["ensemble-K=8#0"].iterations == 0
     assert all(len(r.members) == 8 for n, r in reads.items() if not n.startswith("ensemble-K="))
 
 

@@ -165,6 +165,11 @@ def _check_pipeline(cfg: Config) -> None:
         "eval.num_modes",
         f"must be in [1, {smallest}] (the fewest modes a scored model has), got {ev.num_modes}",
     )
+    check(
+        ev.iterations >= -1,
+        "eval.iterations",
+        f"must be >= 0 (or -1: ensemble.iterations), got {ev.iterations}",
+    )
     check(ev.best_of >= 0, "eval.best_of", f"must be >= 0, got {ev.best_of}")
     check(ev.val_seed >= -1, "eval.val_seed", f"must be >= 0 (or -1: off), got {ev.val_seed}")
     check(

@@ -210,6 +210,7 @@ class EvalConfig:
     # study's val (its K=8 ensemble: lower minADE, minFDE, brier-minFDE and NLL, higher soft-mAP,
     # equal MR) and the default run's (docs/results/default-run.md); cover: the targets' picks
     # (the paper's)
+    iterations: int = -1  # the k-means iterations of that reading; -1: `ensemble.iterations`
     best_of: int = 0  # also minADE/minFDE over this many modes (ETH/UCY: 20); 0: off
     split: str = "val"  # the split scored (tune on val; read test once)
     val_seed: int = -1  # synthetic: score the split of the same world drawn with this seed
@@ -294,8 +295,9 @@ class Config:
 
     def scored_reduction(self) -> Reduction:
         """How stage 5 reads a mixture of more than `eval.num_modes` modes: the ensemble's
-        aggregation with `eval.select`'s picks."""
-        return replace(self.ensemble.reduction(), select=self.eval.select)
+        aggregation with `eval.select`'s picks and `eval.iterations` (where >= 0)."""
+        how = replace(self.ensemble.reduction(), select=self.eval.select)
+        return how if self.eval.iterations < 0 else replace(how, iterations=self.eval.iterations)
 
     def scored_split(self) -> str:
         """The name of what stage 5 scores: `eval.split`, or `val-seed7` for the val rows drawn
