@@ -25,7 +25,7 @@ import sys
 import torch
 
 from metrics import WomdAccumulator
-from metrics.displacement import min_ade
+from metrics.displacement import min_ade, min_fde
 from metrics.womd_config import AVERAGED_OBJECT_TYPES, OBJECT_TYPE_NAMES
 from models.ensemble import mix
 from models.wayformer import INPUT_KEYS
@@ -82,7 +82,7 @@ def main() -> None:
     }
     how, n = cfg.scored_reduction(), cfg.eval.num_modes
     womd = {(s, t): WomdAccumulator(womd_config(cfg.data.dt)) for s in sets for t in SHARPEN}
-    ade, top = {s: [] for s in sets}, {s: [] for s in sets}
+    ade, fde, top = {s: [] for s in sets}, {s: [] for s in sets}, {s: [] for s in sets}
     kinds = []
     read_cfg, read_manifest = scored(cfg, manifest)  # eval.val_seed's rows where it is set
     paths = [s["path"] for s in read_manifest["splits"][cfg.eval.split]["shards"]]
@@ -95,16 +95,19 @@ def main() -> None:
                 full = mix([teachers[i] for i in members], [outputs[i] for i in members], 1.0)
                 reduced = reduce_modes(full, n, how)
                 ade[name].append(min_ade(reduced.mean, batch["fut_xy"], batch["fut_valid"]))
+                fde[name].append(min_fde(reduced.mean, batch["fut_xy"], batch["fut_valid"]))
                 top[name].append(reduced.probs().max(-1).values)
                 for t in SHARPEN:
                     womd_update(womd[(name, t)], reduced.with_temperature(t), batch, cfg.data.dt)
     rows = sum(len(k) for k in kinds)
     print(f"\n{read_cfg.scored_split()} ({rows} rows, data.seed {read_cfg.data.seed}), {n} modes")
     print("soft-mAP with the weights sharpened, pi^(1/t)\n")
-    head = ["ensemble", "minADE", "mean top-mode weight", *(f"soft-mAP, t={t:g}" for t in SHARPEN)]
+    head = ["ensemble", "minADE", "minFDE", "MR", "mean top-mode weight"]
+    head += [f"soft-mAP, t={t:g}" for t in SHARPEN]
     print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
     for name in sets:
-        cells = [f"{float(torch.cat(ade[name]).nanmean()):.3f}"]
+        cells = [f"{float(torch.cat(errors[name]).nanmean()):.3f}" for errors in (ade, fde)]
+        cells.append(f"{womd[(name, 1.0)].compute()['MissRate/avg']:.4f}")  # t moves no mode
         cells.append(f"{float(torch.cat(top[name]).mean()):.3f}")
         cells += [f"{womd[(name, t)].compute()['soft-mAP/avg']:.4f}" for t in SHARPEN]
         print(f"| {name} | " + " | ".join(cells) + " |")
