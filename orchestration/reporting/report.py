@@ -55,8 +55,8 @@ CLASS_COLUMNS = tuple(
 
 # WOMD's MR and soft-mAP weigh the three agent types equally, whatever their counts: on the
 # default world's val split 28 pedestrians and 46 cyclists against 1,525 vehicles, so one
-# pedestrian's miss moves MR by 0.012. Their table per type (each the mean over the horizons)
-# shows which type moves an average.
+# pedestrian missed at every horizon moves MR by 0.012. Their table per type (each the mean
+# over the horizons) shows which type moves an average.
 TYPES = tuple(OBJECT_TYPE_NAMES[t] for t in AVERAGED_OBJECT_TYPES)
 TYPE_COLUMNS = tuple(
     (f"{title} {name.lower()}", f"{key}/{name}", lower)
