@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+import numpy as np
 import torch
 
 from metrics import WomdAccumulator
@@ -113,17 +114,39 @@ def main() -> None:
         print(f"| {name} | " + " | ".join(cells) + " |")
 
     kind = torch.cat(kinds)
-    print("\nPer type: objects; mean top-mode weight; soft-mAP at each t (mean over horizons)\n")
-    head = ["ensemble", "type", "objects", "top-mode weight", *(f"t={t:g}" for t in SHARPEN)]
+    print(
+        "\nPer type: objects; mean top-mode weight; of the (object, horizon) pairs some mode "
+        "matches, those where the most probable one does; soft-mAP at each t (mean over "
+        "horizons)\n"
+    )
+    head = ["ensemble", "type", "objects", "top-mode weight", "top mode matches"]
+    head += [f"t={t:g}" for t in SHARPEN]
     print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
     for name in sets:
         weight = torch.cat(top[name])
         reports = [type_means(womd[(name, t)].compute()) for t in SHARPEN]
+        first = top_mode_matches(womd[(name, 1.0)].state())
         for code in AVERAGED_OBJECT_TYPES:
             label, rows = OBJECT_TYPE_NAMES[code], kind == code
             cells = [str(int(rows.sum())), f"{float(weight[rows].mean()):.3f}"]
+            cells.append(f"{first[code]:.3f}")
             cells += [f"{r[f'soft-mAP/{label}']:.4f}" for r in reports]
             print(f"| {name} | {label.lower()} | " + " | ".join(cells) + " |")
+
+
+def top_mode_matches(state: dict[str, np.ndarray]) -> dict[int, float]:
+    """Per object type, the share of (object, horizon) pairs with a matching mode whose most
+    probable mode matches: what soft-mAP's ranking within an object rewards, and what
+    sharpening the weights leaves as it is."""
+    top = state["confidence"].argmax(axis=1)  # [N]
+    match = state["match"]  # [N, H, K]
+    top_hit = np.take_along_axis(match, top[:, None, None].repeat(match.shape[1], 1), 2)[..., 0]
+    matched = match.any(axis=2)
+    out = {}
+    for code in np.unique(state["object_type"]):
+        rows = (state["object_type"] == code)[:, None] & matched
+        out[int(code)] = float(top_hit[rows].mean()) if rows.any() else float("nan")
+    return out
 
 
 if __name__ == "__main__":
