@@ -106,11 +106,12 @@ def main() -> None:
     head = ["ensemble", "minADE", "minFDE", "MR", "mean top-mode weight"]
     head += [f"soft-mAP, t={t:g}" for t in SHARPEN]
     print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    report = {key: acc.compute() for key, acc in womd.items()}  # mAP pools the split: once each
     for name in sets:
         cells = [f"{float(torch.cat(errors[name]).nanmean()):.3f}" for errors in (ade, fde)]
-        cells.append(f"{womd[(name, 1.0)].compute()['MissRate/avg']:.4f}")  # t moves no mode
+        cells.append(f"{report[(name, 1.0)]['MissRate/avg']:.4f}")  # t moves no mode
         cells.append(f"{float(torch.cat(top[name]).mean()):.3f}")
-        cells += [f"{womd[(name, t)].compute()['soft-mAP/avg']:.4f}" for t in SHARPEN]
+        cells += [f"{report[(name, t)]['soft-mAP/avg']:.4f}" for t in SHARPEN]
         print(f"| {name} | " + " | ".join(cells) + " |")
 
     kind = torch.cat(kinds)
@@ -124,7 +125,7 @@ def main() -> None:
     print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
     for name in sets:
         weight = torch.cat(top[name])
-        reports = [type_means(womd[(name, t)].compute()) for t in SHARPEN]
+        reports = [type_means(report[(name, t)]) for t in SHARPEN]
         first = top_mode_matches(womd[(name, 1.0)].state())
         for code in AVERAGED_OBJECT_TYPES:
             label, rows = OBJECT_TYPE_NAMES[code], kind == code
