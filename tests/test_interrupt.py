@@ -1,6 +1,8 @@
 """Ctrl-C and SIGTERM stop `python -m orchestration.run` in its teachers stage within seconds: one
 line on stderr, exit code 130 or 143, no process of the run left (its local Ray included), no
 MLflow run left RUNNING; and the same command then resumes to the results of a run never stopped.
+So does a stop while Ray's GCS does not answer, and a job whose main thread is held in C code
+ends `GRACE_S` after one signal, at once after a second.
 """
 
 import os
@@ -16,6 +18,8 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
+from orchestration.runtime.interrupt import GRACE_S
+
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[1]
 # Teachers of EPOCHS epochs (about 10 s of training on 2 CPUs: a stop lands inside the stage),
@@ -23,9 +27,11 @@ REPO = Path(__file__).resolve().parents[1]
 EPOCHS = 6
 OVERRIDES = ["preset=tiny", f"train.epochs={EPOCHS}", "train.student_epochs=1", "eval.figures=0"]
 STOP_S = 15  # the most a stop may take, from the signal to the exit
+# a stop whose work is not over GRACE_S after its signal is ended by the watch, and says so
+LATE = f", its work still stopping {GRACE_S:g} s later"
 LAST_LINE = re.compile(
-    r"stopped by SIG(INT|TERM) in 2/5 teachers \(done: 1/5 prepare\); "
-    r"the same command resumes the run"
+    r"stopped by SIG(INT|TERM) in 2/5 teachers \(done: 1/5 prepare\)"
+    rf"({re.escape(LATE)})?; the same command resumes the run"
 )
 
 
@@ -159,9 +165,11 @@ def mlflow_runs(output: Path) -> dict[str, object]:
     return {r.info.run_name: r.info for r in client.search_runs(ids)}
 
 
-def stop_in_teachers(run: Run, signum: int, group: bool, once: str = "") -> dict[str, str]:
-    """Stops `run` in its teachers stage (once `once` is on disk, if given) and checks how it
-    ended.
+def stop_in_teachers(
+    run: Run, signum: int, group: bool, once: str = "", freeze: float = 0.0
+) -> dict[str, str]:
+    """Stops `run` in its teachers stage (once `once` is on disk, if given; `freeze` seconds
+    after its GCS stops answering, if given) and checks how it ended.
 
     Returns:
         The status of every MLflow run it left.
@@ -173,6 +181,10 @@ def stop_in_teachers(run: Run, signum: int, group: bool, once: str = "") -> dict
         assert time.monotonic() < deadline, f"no {once} in 180 s"
         time.sleep(0.1)
     procs = started_by(run.proc.pid, session)
+    if freeze:  # as a GCS too busy to answer, or one going down, holds the calls made to it
+        (gcs,) = [pid for pid, _ in procs if "gcs_server" in cmdline(pid)]
+        os.kill(gcs, signal.SIGSTOP)
+        time.sleep(freeze)
     code, took, stderr = run.stop(signum, group)
     assert code == 128 + signum, stderr
     assert took < STOP_S
@@ -189,6 +201,12 @@ def test_ctrl_c_to_the_process_group_stops_the_run_at_once(tmp_path):
     """As a terminal sends it, to the run and every process of its group (Ray's among them),
     as soon as the teachers stage begins."""
     stop_in_teachers(Run(tmp_path), signal.SIGINT, group=True)
+
+
+def test_a_stop_ends_the_run_in_time_while_rays_gcs_does_not_answer(tmp_path):
+    """The main thread held in a call to the GCS (`ray.cluster_resources()` as the queues are
+    planned) runs no Python signal handler: the watch ends the run."""
+    stop_in_teachers(Run(tmp_path), signal.SIGINT, group=False, freeze=1.0)
 
 
 def test_sigterm_stops_the_run_and_the_rerun_resumes_to_the_same_results(tmp_path):
@@ -224,3 +242,49 @@ def test_sigterm_stops_the_run_and_the_rerun_resumes_to_the_same_results(tmp_pat
     assert whole.wait(timeout=600) == 0, whole.stderr.read()
     results = "results/results.csv"
     assert (stopped / results).read_text() == (tmp_path / "whole" / results).read_text()
+
+
+# The main thread in C code that does not return to Python, as in a call to a GCS that does not
+# answer: a query that counts for ever (sqlite lets other threads run meanwhile).
+HELD = """
+import sqlite3
+from orchestration.runtime import interrupt
+interrupt.arm()
+interrupt.on_stop(lambda: print("cleaned up", flush=True))
+print("held", flush=True)
+count = "WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n) SELECT count(*) FROM n"
+sqlite3.connect(":memory:").execute(count)
+"""
+
+
+@pytest.mark.parametrize("signals", [1, 2])
+def test_a_job_held_in_c_code_ends_after_the_grace_or_at_a_second_signal(signals):
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HELD],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout.readline() == "held\n"
+    time.sleep(1.0)  # into the query: a signal before it would be raised in Python
+    sent = time.monotonic()
+    for _ in range(signals):
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.2)
+    try:
+        code = proc.wait(timeout=GRACE_S + 5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail(f"still running {GRACE_S + 5:g} s after {signals} SIGINT")
+    took = time.monotonic() - sent
+    out, err = proc.communicate()
+    assert code == 130 and out == "cleaned up\n", (code, out, err)
+    if signals == 1:  # the handler never ran: the watch ended it at the grace
+        assert GRACE_S <= took < GRACE_S + 2
+        assert err == f"stopped by SIGINT{LATE}; the same command resumes the run\n"
+    else:
+        assert took < GRACE_S / 2
+        assert (
+            err == "stopped at once by a second signal (SIGINT); the same command resumes the run\n"
+        )

@@ -10,8 +10,15 @@ again 50 ms later: raised there it would leave the write's transaction open, and
 sqlite store would hold every later write (the runs' KILLED among them) for MLflow's 20 s busy
 timeout. `end` then runs the cleanups registered with `on_stop`, newest first (the tracker ends
 the runs still open as KILLED), prints one line on stderr, ends the processes the job owns and
-exits with 128 + the signal's number (130 for SIGINT, 143 for SIGTERM). A second signal exits
-at once, giving the cleanups a second.
+exits with 128 + the signal's number (130 for SIGINT, 143 for SIGTERM).
+
+Python runs a signal's handler only once the main thread is back in Python, and a call into
+Ray's core can hold it in C++ for as long as Ray's GCS does not answer: one that is going down
+with the rest of a Ctrl-C'd process group, or one too busy to (a run whose GCS was frozen sat in
+`ray.cluster_resources()` for as long as it stayed frozen). So a watch thread hears the signals
+too, off the wakeup fd that Python's C-level handler writes each signal's number to: a second
+signal exits at once, giving the cleanups a second, and a stop still running `GRACE_S` after its
+signal is ended the same way, its line saying so.
 
 The processes a job owns are its descendants and those whose command line or open files lie in a
 folder registered with `own`: a local Ray's session folder, where its workers and agents keep
@@ -40,11 +47,21 @@ from collections.abc import Callable
 from types import FrameType
 from typing import NoReturn
 
+GRACE_S = 8.0  # the most a stop may take from its signal before the watch ends it
+
 _armed = False
 _stop: Stopped | None = None  # the first signal's
-_raised = False  # whether `_stop` was raised (a signal after that exits at once)
+_raised = False  # whether `_stop` was raised in the main thread
 _cleanups: list[Callable[[], None]] = []
 _folders: list[str] = []
+_place: tuple[str, list[str]] | None = None  # the display's stage and the stages done
+_wakeup = -1  # the pipe's end Python's C-level handler writes each signal's number to
+# Re-entrant: a second signal's handler may run inside the first's, where it holds the lock.
+_lock = threading.RLock()  # over what follows
+_heard = 0  # the signals the watch has heard, our own re-sends aside
+_resent = 0  # our re-sends (see `_on_signal`) whose wakeup byte the watch has not read yet
+_grace: threading.Timer | None = None
+_exiting = threading.Lock()  # held by the one thread that exits
 
 
 class Stopped(KeyboardInterrupt):
@@ -52,41 +69,62 @@ class Stopped(KeyboardInterrupt):
 
     Attributes:
         signum: The signal that asked for it.
-        stage: The stage it stopped in ("" outside any), set by the display.
-        done: The stages done before it, set by the display (None: the job has no display).
     """
 
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
-        self.stage = ""
-        self.done: list[str] | None = None
 
     @property
     def code(self) -> int:
         """The exit code a shell gives a process this signal ended."""
         return 128 + self.signum
 
-    def message(self) -> str:
-        """The job's last line: what stopped it, where, what was done, how to go on."""
-        where = f" in {self.stage}" if self.stage else ""
-        done = "" if self.done is None else f" (done: {', '.join(self.done) or 'nothing'})"
-        return f"stopped by {self.args[0]}{where}{done}; the same command resumes the run"
+    def message(self, waited: float = 0.0) -> str:
+        """The job's last line: what stopped it, where, what was done, how to go on; `waited`,
+        the seconds after which the watch ended a stop still under way."""
+        stage, done = _place if _place is not None else ("", None)
+        where = f" in {stage}" if stage else ""
+        finished = "" if done is None else f" (done: {', '.join(done) or 'nothing'})"
+        late = f", its work still stopping {waited:g} s later" if waited else ""
+        return f"stopped by {self.args[0]}{where}{finished}{late}; the same command resumes the run"
 
 
 def arm() -> None:
     """Makes SIGINT and SIGTERM stop the job (main thread only; a command calls it once)."""
-    global _armed
+    global _armed, _wakeup
+    if _armed:
+        return
     _armed = True
+    heard, _wakeup = os.pipe()
+    os.set_blocking(_wakeup, False)  # as `signal.set_wakeup_fd` wants it
+    threading.Thread(target=_watch, args=(heard,), name="stop-watch", daemon=True).start()
+    os.register_at_fork(after_in_child=_unwatch)
     reinstall()
 
 
+def _unwatch() -> None:
+    """In a forked child: its signals are not the job's (a Ctrl-C to the process group would
+    reach the watch twice, as a second signal)."""
+    with contextlib.suppress(ValueError):  # not forked from the main thread
+        signal.set_wakeup_fd(-1)
+
+
 def reinstall() -> None:
-    """Puts the handlers back once `ray.init` has put its own in place (a C++ one of Ray's core
-    dumps a stack trace on SIGTERM and aborts). Does nothing unless `arm` was called."""
+    """Puts the handlers and the wakeup fd back once `ray.init` has put its own in place (a C++
+    handler of Ray's core dumps a stack trace on SIGTERM and aborts). Does nothing unless `arm`
+    was called."""
     if _armed:
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, _on_signal)
+        signal.set_wakeup_fd(_wakeup, warn_on_full_buffer=False)
+
+
+def at(stage: str, done: list[str]) -> None:
+    """Where the job is, for its last line: the stage it runs ("" between two) and the stages
+    done. The display says it; a job without one has neither in its line."""
+    global _place
+    _place = (stage, list(done))
 
 
 def requested() -> bool:
@@ -128,21 +166,74 @@ def _clean_up() -> None:
             print(f"while stopping: {type(err).__name__}: {err}", file=sys.stderr)
 
 
+def _clean_up_within(seconds: float) -> None:
+    """The cleanups, in a thread of their own: the caller's may hold what they need."""
+    cleaning = threading.Thread(target=_clean_up, daemon=True)
+    cleaning.start()
+    cleaning.join(timeout=seconds)
+
+
+def _first(signum: int) -> Stopped:
+    """The stop (made by the first signal) and its grace timer, started once."""
+    global _stop, _grace
+    with _lock:
+        _stop = _stop or Stopped(signum)
+        if _grace is None:
+            _grace = threading.Timer(GRACE_S, _overdue)
+            _grace.daemon = True
+            _grace.start()
+        return _stop
+
+
 def _on_signal(signum: int, frame: FrameType | None) -> None:
-    global _stop, _raised
-    if _raised:  # the cleanups get a second, in a thread: this one may hold what they need
-        cleaning = threading.Thread(target=_clean_up, daemon=True)
-        cleaning.start()
-        cleaning.join(timeout=1.0)
-        name = signal.Signals(signum).name
-        line = f"stopped at once by a second signal ({name}); the same command resumes the run"
-        _exit_with(line, 128 + signum)
-    _stop = _stop or Stopped(signum)
+    global _raised, _resent
+    stop = _first(signum)
+    if _raised:  # a second signal: the watch exits at once
+        return
     if _in_database(frame):
+        with _lock:
+            _resent += 1
         threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()
         return
     _raised = True
-    raise _stop
+    raise stop
+
+
+def _watch(heard: int) -> None:
+    """Reads the signals off the wakeup fd, whatever the main thread is doing: the first starts
+    the stop (and its grace), a second exits at once."""
+    global _heard, _resent
+    while True:
+        for signum in os.read(heard, 64):
+            if signum not in (signal.SIGINT, signal.SIGTERM):
+                continue
+            with _lock:
+                if _resent:
+                    _resent -= 1
+                    continue
+                _heard += 1
+                again = _heard > 1
+            if again:
+                _at_once(signum)
+            _first(signum)
+
+
+def _at_once(signum: int) -> NoReturn:
+    """Ends the job on a second signal, giving the cleanups a second."""
+    _clean_up_within(1.0)
+    name = signal.Signals(signum).name
+    _exit_with(
+        f"stopped at once by a second signal ({name}); the same command resumes the run",
+        128 + signum,
+    )
+
+
+def _overdue() -> None:
+    """Ends a stop still under way `GRACE_S` after its signal: its main thread held in a call
+    that does not return, or a cleanup waiting on what will not come."""
+    assert _stop is not None
+    _clean_up_within(1.0)
+    _exit_with(_stop.message(waited=GRACE_S), _stop.code)
 
 
 def _in_database(frame: FrameType | None) -> bool:
@@ -155,6 +246,8 @@ def _in_database(frame: FrameType | None) -> bool:
 
 
 def _exit_with(line: str, code: int) -> NoReturn:
+    if not _exiting.acquire(blocking=False):  # another thread exits: its `os._exit` ends this one
+        threading.Event().wait()
     sys.stdout.flush()
     print(line, file=sys.stderr, flush=True)  # before the processes go: nothing can follow it
     _kill_owned()

@@ -144,6 +144,7 @@ class Display:
         self._stage_t0 = 0.0
         self.finished: list[str] = []  # the stages done, in order
         self._board: Any = None
+        self._board_lock = threading.Lock()  # apart from `_lock`: making the board calls Ray
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._drawn = 0
@@ -155,6 +156,7 @@ class Display:
     def __enter__(self) -> Display:
         global _current
         _current = self
+        interrupt.at("", self.finished)
         if self.tty:  # other prints go above the block
             self._saved, sys.stdout = sys.stdout, _Above(self)  # type: ignore[assignment]
         self._thread = threading.Thread(target=self._loop, name="progress", daemon=True)
@@ -163,11 +165,9 @@ class Display:
 
     def __exit__(self, kind: object, exc: BaseException | None, tb: object) -> None:
         global _current
-        stop = interrupt.stopped(exc)
-        if stop is not None:  # its last line says what was done
-            stop.done = list(self.finished)
         self._stop.set()
-        if self._thread is not None and stop is None:  # a stop does not wait on the board
+        stopped = interrupt.stopped(exc) is not None
+        if self._thread is not None and not stopped:  # a stop does not wait on the board
             self._thread.join(timeout=5)
         with self._lock:
             self._erase()
@@ -178,6 +178,7 @@ class Display:
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
         """A stage: its start, its models (registered by the trainers) and how long it took."""
+        interrupt.at(name, self.finished)  # before its first line: a stop's line says where
         with self._lock:
             self._stage, self._stage_t0, self._rows = name, time.monotonic(), {}
             self._last_plain = self._stage_t0
@@ -187,9 +188,10 @@ class Display:
             yield
             ended = "done in"
             self.finished.append(name)
+            interrupt.at("", self.finished)
         except KeyboardInterrupt as err:
-            if (stop := interrupt.stopped(err)) is not None:
-                ended, stop.stage = "stopped after", stop.stage or name
+            if interrupt.stopped(err) is not None:
+                ended = "stopped after"
             raise
         finally:
             with self._lock:
@@ -229,11 +231,13 @@ class Display:
             self._event(name)
 
     def reporter(self, name: str) -> Progress:
-        """The handle a training run of `name` reports through (creates the board once)."""
-        with self._lock:
+        """The handle a training run of `name` reports through (creates the board once, outside
+        the display's lock: an actor's first creation waits on Ray's GCS, as long as it does not
+        answer, and a stop's stage line must not wait on that)."""
+        with self._board_lock:
             if self._board is None:
                 self._board = ray.remote(num_cpus=0)(_Board).remote()
-            return Progress(self._board, name)
+        return Progress(self._board, name)
 
     def note(self, line: str) -> None:
         """Prints a line (above the live block on a terminal)."""
