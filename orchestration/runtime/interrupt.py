@@ -47,7 +47,10 @@ from collections.abc import Callable
 from types import FrameType
 from typing import NoReturn
 
-GRACE_S = 8.0  # the most a stop may take from its signal before the watch ends it
+# The most a stop may take from its signal before the watch ends it. A stop of the default run
+# in its teachers stage takes 0.2-2.3 s on 2 CPUs (2 s of it the wait for the workers' last
+# reports); 8 s leaves the cleanups room on a remote tracking server.
+GRACE_S = 8.0
 
 _armed = False
 _stop: Stopped | None = None  # the first signal's
