@@ -5,6 +5,7 @@ So does a stop while Ray's GCS does not answer, and a job whose main thread is h
 ends `GRACE_S` after one signal, at once after a second.
 """
 
+import contextlib
 import os
 import queue
 import re
@@ -158,6 +159,14 @@ def cmdline(pid: int) -> str:
         return "(gone)"
 
 
+def comm(pid: int) -> str:
+    """The process's executable name (its command line may be a long path)."""
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return ""
+
+
 def mlflow_runs(output: Path) -> dict[str, object]:
     """Every MLflow run of the output's store: run name -> its `RunInfo`."""
     client = MlflowClient(f"sqlite:///{output}/mlflow.db")
@@ -174,17 +183,22 @@ def stop_in_teachers(
     Returns:
         The status of every MLflow run it left.
     """
-    session = run.wait_for(r"its logs: (\S+)/logs").group(1)
-    run.wait_for(r"^\[2/5 teachers\] \.\.\.")
-    deadline = time.monotonic() + 180
-    while once and not list(run.output.glob(once)):
-        assert time.monotonic() < deadline, f"no {once} in 180 s"
-        time.sleep(0.1)
-    procs = started_by(run.proc.pid, session)
-    if freeze:  # as a GCS too busy to answer, or one going down, holds the calls made to it
-        (gcs,) = [pid for pid, _ in procs if "gcs_server" in cmdline(pid)]
-        os.kill(gcs, signal.SIGSTOP)
-        time.sleep(freeze)
+    try:
+        session = run.wait_for(r"its logs: (\S+)/logs").group(1)
+        run.wait_for(r"^\[2/5 teachers\] \.\.\.")
+        deadline = time.monotonic() + 180
+        while once and not list(run.output.glob(once)):
+            assert time.monotonic() < deadline, f"no {once} in 180 s"
+            time.sleep(0.1)
+        procs = started_by(run.proc.pid, session)
+        if freeze:  # as a GCS too busy to answer, or one going down, holds the calls made to it
+            (gcs,) = [pid for pid, _ in procs if comm(pid) == "gcs_server"]
+            os.kill(gcs, signal.SIGSTOP)
+            time.sleep(freeze)
+    except BaseException:  # not stopped: it must not run on beside the tests that follow
+        with contextlib.suppress(ProcessLookupError):  # it ended by itself
+            os.killpg(run.proc.pid, signal.SIGKILL)
+        raise
     code, took, stderr = run.stop(signum, group)
     assert code == 128 + signum, stderr
     assert took < STOP_S
