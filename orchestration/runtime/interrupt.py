@@ -169,11 +169,13 @@ def _clean_up() -> None:
             print(f"while stopping: {type(err).__name__}: {err}", file=sys.stderr)
 
 
-def _clean_up_within(seconds: float) -> None:
-    """The cleanups, in a thread of their own: the caller's may hold what they need."""
+def _end_now(line: str, code: int) -> NoReturn:
+    """Ends the job from the watch: the cleanups get a second, in a thread of their own (the
+    thread the stop could not reach may hold what they need)."""
     cleaning = threading.Thread(target=_clean_up, daemon=True)
     cleaning.start()
-    cleaning.join(timeout=seconds)
+    cleaning.join(timeout=1.0)
+    _exit_with(line, code)
 
 
 def _first(signum: int) -> Stopped:
@@ -217,26 +219,17 @@ def _watch(heard: int) -> None:
                 _heard += 1
                 again = _heard > 1
             if again:
-                _at_once(signum)
+                name = signal.Signals(signum).name
+                line = f"stopped at once by a second signal ({name})"
+                _end_now(f"{line}; the same command resumes the run", 128 + signum)
             _first(signum)
-
-
-def _at_once(signum: int) -> NoReturn:
-    """Ends the job on a second signal, giving the cleanups a second."""
-    _clean_up_within(1.0)
-    name = signal.Signals(signum).name
-    _exit_with(
-        f"stopped at once by a second signal ({name}); the same command resumes the run",
-        128 + signum,
-    )
 
 
 def _overdue() -> None:
     """Ends a stop still under way `GRACE_S` after its signal: its main thread held in a call
     that does not return, or a cleanup waiting on what will not come."""
     assert _stop is not None
-    _clean_up_within(1.0)
-    _exit_with(_stop.message(waited=GRACE_S), _stop.code)
+    _end_now(_stop.message(waited=GRACE_S), _stop.code)
 
 
 def _in_database(frame: FrameType | None) -> bool:
